@@ -68,19 +68,21 @@ def scene_dict(case: str, n: int, precision: str) -> dict:
     return d
 
 
-def _dambreak3d_scene(n: int, precision: str):
+def _dambreak3d_scene(n: int, precision: str, full: bool = False):
     """A 3-D dam break in a closed tank (walls on every face): n x n/4 x n/2 cells, water
-    column of a quarter of the length, full width and 3/4 of the height."""
+    column of a quarter of the length, full width and 3/4 of the height. `full`: the same
+    tank filled with water (a fluid-only run: the fluid kernel on the dam break's tank)."""
     from parlbm.scene import scene_from_dict
 
     dx = 1.0 / n
+    top = [n * dx, n / 4 * dx, n / 2 * dx] if full else [n / 4 * dx, n / 4 * dx, 3 * n / 8 * dx]
     d = {"name": "bench_dambreak3d",
          "domain": {"size": [n * dx, n / 4 * dx, n / 2 * dx], "dx": dx, "periodic": [False, False, False],
                     "gravity": [0.0, 0.0, -9.81]},
          "time": {"end": 10.0},
          "fluid": {"density": 1000.0, "rheology": "newtonian", "viscosity": 0.5, "collision": "trt",
-                   "fill": [{"shape": "box", "min": [0, 0, 0], "max": [n / 4 * dx, n / 4 * dx, 3 * n / 8 * dx]}]},
-         "output": {"every": 10.0, "fields": ["fill"]},
+                   "fill": [{"shape": "box", "min": [0, 0, 0], "max": top}]},
+         "output": {"every": 10.0, "fields": ["velocity"]},
          "numerics": {"precision": precision}}
     return scene_from_dict(d)
 
@@ -107,8 +109,8 @@ def time_case(case: str, n: int, precision: str, steps: int, comm=None) -> dict:
     comm = comm or MPI.COMM_WORLD
     if case == "dambreak":
         scene = _dambreak_scene(n, precision)
-    elif case == "dambreak3d":
-        scene = _dambreak3d_scene(n, precision)
+    elif case in ("dambreak3d", "tank3d"):
+        scene = _dambreak3d_scene(n, precision, full=case == "tank3d")
     else:
         scene = scene_from_dict(scene_dict(case, n, precision))
     run = Run(scene, comm, None, progress=False)
@@ -182,6 +184,7 @@ def main_bench(args) -> int:
     plan.append(("solid90", "float64", 1, cores))
     plan.append(("dambreak", "float64", 1, cores))
     plan.append(("dambreak", "float64", 2, 1))
+    plan.append(("tank3d", "float64", 1, cores))
     plan.append(("dambreak3d", "float64", 1, cores))
     plan.append(("dambreak3d", "float64", 2, 1))
     print(f"  {'case':9s} {'prec':7s} {'ranks':>5s} {'thr':>3s} {'MLUPS':>7s} {'roofline':>8s} {'ms/step':>8s} {'B/cell':>7s}")
@@ -216,6 +219,10 @@ def main_bench(args) -> int:
     kd3 = ("dambreak3d", "float64", 1, cores)
     if kd3 in by and kw in by:
         summary["freesurface3d_cost_per_cell"] = by[kw]["mlups"] / by[kd3]["mlups"]
+    kt3 = ("tank3d", "float64", 1, cores)
+    if kd3 in by and kt3 in by:
+        # the same against the fluid kernel on the same tank (walls and all), filled
+        summary["freesurface3d_cost_per_cell_same_tank"] = by[kt3]["mlups"] / by[kd3]["mlups"]
     res["summary"] = summary
     for k, v in summary.items():
         print(f"  {k}: {v:.2f}")

@@ -8,6 +8,7 @@ import pytest
 from mpi4py import MPI
 
 from mpirun import REPO, run_cli
+from parlbm.freesurface import RHO_GAS
 from parlbm.runner import Run
 from parlbm.scene import load_scene, scene_from_dict
 
@@ -24,10 +25,14 @@ def tank(viscosity=3.0, level=0.0205):
             "output": {"every": 1.0, "fields": ["fill"]}}
 
 
-def test_tank_at_rest_is_hydrostatic():
-    """Half-full tank: |u| < 1e-6 (lattice) after 2000 steps, p = rho g (h - z) within 1%,
-    mass constant to 1e-12."""
-    run = Run(scene_from_dict(tank()), MPI.COMM_SELF, None, progress=False)
+@pytest.mark.parametrize("level", [0.0205, 0.0208, 0.0202])
+def test_tank_at_rest_is_hydrostatic(level):
+    """Tank filled to 20.5, 20.8 and 20.2 cells: |u| < 1e-6 (lattice) after 2000 steps, mass
+    constant to 1e-12, and the pressure p - p_gas = rho g (surface - z) within 1% in every
+    liquid cell, with the surface where the fill puts it (interface cell + its fill): the gas
+    pressure acts at the surface, not half a cell above whichever cell holds it (there the
+    top cells would be off by 20%)."""
+    run = Run(scene_from_dict(tank(level=level)), MPI.COMM_SELF, None, progress=False)
     assert run.fs is not None
     m0 = run.liquid_mass()
     run.run(2000)
@@ -39,11 +44,13 @@ def test_tank_at_rest_is_hydrostatic():
     top = int(np.flatnonzero(fill > 0)[-1])  # the interface cell
     surface = top + fill[top]  # liquid height in cells
     z = np.arange(top) + 0.5
-    p = (col[:top] - col[top]) / 3  # lattice pressure relative to the interface cell
+    p = (col[:top] - RHO_GAS) / 3  # lattice pressure relative to the gas
     g = 9.81 * 1e-8 / 1e-3
-    exact = np.mean(col[:top]) * g * (top + 0.5 - z)
+    exact = col[:top] * g * (surface - z)
     assert np.abs(p / exact - 1).max() < 0.01
-    assert abs(surface - 20.5) < 0.05
+    # the liquid's density settles to the gas pressure at the surface (weak compressibility),
+    # which moves the level by up to 0.05 cells (measured)
+    assert abs(surface - level / 0.001) < 0.07
 
 
 def test_full_scene_is_not_free_surface():

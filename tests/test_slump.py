@@ -1,6 +1,6 @@
 """Slump of a Bingham sample (spreading limit): final radius against
 tau_y = 225 rho g Omega^2 / (128 pi^2 R^5) and profile against h(r) = sqrt(2 tau_y (R - r)/(rho g)).
-Slow: 18000 steps of a 125 x 125 x 30 quarter domain per yield stress."""
+Slow: 13500 steps of a 125 x 125 x 30 quarter domain per yield stress, and a planar slump."""
 import glob
 import math
 import os
@@ -29,7 +29,7 @@ def final_shape(out):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("tau_y", [5.0, 10.0])
+@pytest.mark.parametrize("tau_y", [5.0, 7.5])
 def test_slump_spreading_limit(tmp_path, tau_y):
     out = str(tmp_path)
     run_cli(["run", SCENE, "--out", out, "--quiet", "--set", f"fluid.yield_stress={tau_y}"], ranks=2, timeout=3000)
@@ -44,8 +44,45 @@ def test_slump_spreading_limit(tmp_path, tau_y):
         rm = r[ring].mean()
         errs.append(h[ring].mean() / math.sqrt(2 * tau_y * (R - rm) / (RHO * G)) - 1)
     print("profile errors", np.round(errs, 3))
-    # measured (2 ranks, dx = 1 mm): tau_y = 5 Pa R -4.6%, rings +5, +8, +12, +12, +15% (mean 10.4%);
-    # 10 Pa R -5.0%, rings +1, +4, +8, +12, +17% (8.4%). Above the theory by up to ~15%, more towards the
-    # edge: the thin-layer law is the limit h/R -> 0 and the final h(0)/R is about 0.1 here (a
-    # planar slump with h/L = 0.06 is within 5% on average; README, "Slump").
-    assert np.abs(errs).mean() < 0.15 and np.abs(errs).max() < 0.22
+    # measured (2 ranks, dx = 1 mm, at rest): 5 Pa R -4.9%, rings -1, +2, +6, +11, +17% (7.3%);
+    # 7.5 Pa R -4.9%, rings +2, +4, +6, +10, +14% (7.0%). The excess near the edge is the blunt
+    # front: the bed stress is resolved at the first cell's centre, so a front a few cells high
+    # must be steeper to yield, and the nose stays a few cells high (the planar slump below
+    # reaches the law; README, "Slump"). Inside 0.5 R the sample stopped below yield.
+    assert np.abs(errs).mean() < 0.12 and np.abs(errs).max() < 0.22
+
+
+PLANAR = os.path.join(REPO, "tests", "scenes", "slump_planar.toml")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("tau_y, block", [(2.5, "[0.08, 0.004, 0.012]"), (5.0, "[0.06, 0.004, 0.016]")])
+def test_planar_slump_reaches_the_spreading_limit(tmp_path, tau_y, block):
+    """Planar slump, 10 s on 2 ranks: final length L = (3 A / (2 sqrt(2 tau_y / (rho g))))^(2/3)
+    within 3%, and h(x) = sqrt(2 tau_y (L - x) / (rho g)) by bands of 0.1 L from 0.3 L to 0.8 L
+    within 5% on average and 8% each. Both blocks are taller than the final centre height, so
+    the whole sample yields on its way (the theory's assumption). It comes to the limit from
+    below and stays there since the gas pressure acts at the surface itself
+    (kernels.boundary.gas_link_density). Before, the surface set into one-cell steps and the
+    sample crept on through the limit (plastic viscosity 0.25 Pa s: L +7% at 24 s, moving)."""
+    out = str(tmp_path)
+    run_cli(["run", PLANAR, "--out", out, "--quiet", "--set", f"fluid.yield_stress={tau_y}",
+             "--set", f"fluid.fill[0].max={block}"], ranks=2, timeout=3000)
+    path = sorted(glob.glob(os.path.join(out, "snapshots", "*.h5")))[-1]
+    with h5py.File(path, "r") as f:
+        fill = f["fields/fill"][()]
+        dx = float(f.attrs["dx"])
+    h = fill.sum(axis=2).mean(axis=1) * dx
+    area = h.sum() * dx
+    L = (fill[:, :, 0] >= 0.5).sum() / fill.shape[1] * dx  # footprint
+    L_theory = (3 * area / (2 * math.sqrt(2 * tau_y / (RHO * G)))) ** (2 / 3)
+    x = (np.arange(h.size) + 0.5) * dx
+    errs = []
+    for lo in (0.3, 0.4, 0.5, 0.6, 0.7):
+        band = (x >= lo * L) & (x < (lo + 0.1) * L)
+        errs.append(h[band].mean() / math.sqrt(2 * tau_y * (L - x[band].mean()) / (RHO * G)) - 1)
+    print(f"tau_y = {tau_y} Pa: L = {L * 1e3:.1f} mm, theory {L_theory * 1e3:.1f} mm; profile errors", np.round(errs, 3))
+    # measured (2 ranks, dx = 1 mm, 10 s): 2.5 Pa L -1.2%, bands within 1.8% on average;
+    # 5 Pa L +0.0% (at rest since 8 s), bands -2, 0, +2, +4, +6% (3.0%)
+    assert abs(L / L_theory - 1) < 0.03
+    assert np.abs(errs).mean() < 0.05 and np.abs(errs).max() < 0.08

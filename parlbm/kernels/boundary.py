@@ -60,6 +60,45 @@ def own_velocity(F, base, G, x, gx, gy, gz):
 
 
 @numba.njit(inline="always")
+def _fill_near(flag, phi, y, own):
+    return own if flag[y] == 3 else phi[y]  # a solid neighbour counts as the cell's own fill
+
+
+@numba.njit(inline="always")
+def surface_plane(flag, phi, x, sx, sy, sz, gx, gy, gz):
+    """The free surface through interface cell x as a plane, for the gas links' pressure
+    (gas_link_density): returns (k, nx, ny, nz, d) with n the unit normal -grad phi (towards
+    the gas; central differences, a solid neighbour counts as the cell's own fill), d the
+    surface's distance from the centre along n, (phi - 1/2) max_i |n_i| (a plane through a unit
+    cell leaving the fill phi behind it, to first order), and k = 3 g . n. k = 0 where phi has no
+    gradient."""
+    own = phi[x]
+    nx = _fill_near(flag, phi, x - sx, own) - _fill_near(flag, phi, x + sx, own)
+    ny = _fill_near(flag, phi, x - sy, own) - _fill_near(flag, phi, x + sy, own)
+    nz = _fill_near(flag, phi, x - sz, own) - _fill_near(flag, phi, x + sz, own)
+    n2 = nx * nx + ny * ny + nz * nz
+    if n2 == 0.0:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    inv = 1.0 / np.sqrt(n2)
+    nx *= inv
+    ny *= inv
+    nz *= inv
+    d = (own - 0.5) * max(abs(nx), abs(ny), abs(nz))
+    return 3.0 * (gx * nx + gy * ny + gz * nz), nx, ny, nz, d
+
+
+@numba.njit(inline="always")
+def gas_link_density(q, rho_gas, k, nx, ny, nz, d):
+    """The density a gas link q of an interface cell is reconstructed at. The reconstruction
+    imposes it half-way along the link, at -c_q / 2 from the cell centre; the gas pressure
+    acts at the surface (surface_plane), so there the pressure is p_gas plus the hydrostatic
+    rho g . n times the distance from the surface: rho_gas (1 + k (-c_q . n / 2 - d)). With
+    rho_gas alone the surface would sit half a cell beyond whichever cell holds it, whatever
+    its fill, and a slow surface (a yield-stress slump) would set into steps of one cell."""
+    return rho_gas * (1.0 + k * (-0.5 * (_C[q, 0] * nx + _C[q, 1] * ny + _C[q, 2] * nz) - d))
+
+
+@numba.njit(inline="always")
 def gas_link(q, rho_gas, vx, vy, vz, usq, f_out):
     """The population a gas cell sends along q into an interface cell: f_eq_q + f_eq_qb at the
     gas density and the cell's velocity v (the odd terms cancel) minus f_out = f*_qb(x), the
@@ -114,6 +153,7 @@ def fill_links(F, base, G, sx, sy, sz, cell_start, link_x, link_code, link_src, 
         dm = 0.0
         if interface:
             vx, vy, vz, usq = own_velocity(F, base, G, x0, gx, gy, gz)
+            k, nx, ny, nz, d = surface_plane(flag, phi, x0, sx, sy, sz, gx, gy, gz)
         for l in range(cell_start[c], cell_start[c + 1]):
             x = link_x[l]
             code = link_code[l]
@@ -136,7 +176,8 @@ def fill_links(F, base, G, sx, sy, sz, cell_start, link_x, link_code, link_src, 
                         F[base + q * G + y] = val
                         continue
                 elif interface and kind == FREE_SLIP and s >= 0 and flag[s] == 0:
-                    F[base + q * G + y] = gas_link(q, rho_gas, vx, vy, vz, usq, fstar)
+                    F[base + q * G + y] = gas_link(q, gas_link_density(q, rho_gas, k, nx, ny, nz, d), vx, vy, vz,
+                                                   usq, fstar)
                     continue
             elif kind == PRESSURE:
                 rho, jx, jy, jz = cell_moments(F, base, G, x)

@@ -21,7 +21,7 @@ indexed by the same flat cell index; `shape` is the ghosted block shape.
 import numba
 import numpy as np
 
-from parlbm.kernels.boundary import cell_density, cell_moments, gas_link
+from parlbm.kernels.boundary import cell_density, cell_moments, gas_link, gas_link_density, surface_plane
 from parlbm.lattice import C, OPPOSITE, W
 from parlbm.rheology import P_MAGIC, P_TAU0
 
@@ -62,13 +62,14 @@ def _interface_exchange_source():
               "        vz = (jz - 0.5 * r0 * gz) / r0",
               "        dm = 0.0",
               "        phx = phi[x]",
-              "        usq = 1.5 * (vx * vx + vy * vy + vz * vz)"]
+              "        usq = 1.5 * (vx * vx + vy * vy + vz * vz)",
+              "        k, nx, ny, nz, d = surface_plane(flag, phi, x, sx, sy, sz, gx, gy, gz)"]
     for q in range(1, 19):
         qb = int(OPPOSITE[q])
         lines += [f"        y = x - ({int(C[q, 0])} * sx + {int(C[q, 1])} * sy + {int(C[q, 2])} * sz)",
                   "        fy = flag[y]",
                   "        if fy == GAS:",
-                  f"            F[src + {q} * G + y] = gas_link({q}, rho_gas, vx, vy, vz, usq, f{qb})",
+                  f"            F[src + {q} * G + y] = gas_link({q}, gas_link_density({q}, rho_gas, k, nx, ny, nz, d), vx, vy, vz, usq, f{qb})",
                   "        elif fy == FLUID:",
                   f"            dm += F[src + {q} * G + y] - f{qb}",
                   "        elif fy == INTERFACE:",
