@@ -137,3 +137,47 @@ def test_free_slip_symmetry_plane_equals_the_mirrored_full_tank():
     assert np.abs(a - b).max() < 2e-3, np.abs(a - b).max()
     assert abs(half.liquid_mass() / m0 - 1) < 1e-12
     assert b[0].sum(axis=1).mean() < 10.0  # the column at the plane came down from 20 cells
+
+
+@pytest.mark.parametrize("m, reverted", [(0.1, True), (1.01, False)])
+def test_enclosed_cell_that_fills_without_receivers(m, reverted):
+    """An interface cell that fills (no gas neighbour) with nobody to take its excess or
+    deficit: a deficit (a gas pocket closing at low fill) leaves it interface as it is; an
+    excess is kept by scaling its populations to rho = m. Before, a deficit was scaled in
+    too: a pocket closing at 0.1 fill made rho = 0.4 and blew the 3-D dam break up."""
+    import parlbm.kernels.freesurface as kf
+    from parlbm.lattice import W
+    shape = np.array([5, 5, 5])
+    G = int(shape.prod())
+    F = np.tile(np.asarray(W, dtype=np.float64)[:, None], (1, G)).ravel()  # rest, rho = 1
+    flag = np.full(G, kf.FLUID, dtype=np.uint8)
+    x = 2 + 5 * (2 + 5 * 2)
+    flag[x] = kf.TO_FLUID
+    mass = np.ones(G)
+    mass[x] = m
+    share = np.zeros(G)
+    band = np.array([x], dtype=np.int64)
+    before = F.copy()
+    kf.excess_shares(F, 0, G, shape, band, flag, mass, share)
+    cell = F.reshape(19, G)[:, x]
+    if reverted:
+        assert flag[x] == kf.REVERTED and np.array_equal(F, before)
+    else:
+        assert flag[x] == kf.TO_FLUID and abs(cell.sum() - m) < 1e-14
+    assert share[x] == 0.0
+
+
+def test_3d_dam_break_runs_through_the_impact():
+    """The benchmark's 3-D dam break (128 x 32 x 64 closed tank, tau = 0.506) for 3000 steps:
+    the surge hits the far wall and gas pockets close behind it. It blew up at step 900
+    (pockets closing at low fill were scaled to rho = m); now it stays stable (Run raises
+    InstabilityError otherwise) with |u| < 0.3 (lattice; measured 0.23) and exact mass."""
+    from parlbm.bench import _dambreak3d_scene
+    run = Run(_dambreak3d_scene(128, "float64"), MPI.COMM_SELF, None, progress=False)
+    m0 = run.liquid_mass()
+    umax = 0.0
+    for _ in range(30):
+        run.run(100)
+        umax = max(umax, float(np.abs(run.fluid.moments()[1]).max()))
+    assert umax < 0.3
+    assert abs(run.liquid_mass() / m0 - 1) < 1e-12

@@ -45,10 +45,10 @@ def test_slump_spreading_limit(tmp_path, tau_y):
         errs.append(h[ring].mean() / math.sqrt(2 * tau_y * (R - rm) / (RHO * G)) - 1)
     print("profile errors", np.round(errs, 3))
     # measured (2 ranks, dx = 1 mm, at rest): 5 Pa R -4.9%, rings -1, +2, +6, +11, +17% (7.3%);
-    # 7.5 Pa R -4.9%, rings +2, +4, +6, +10, +14% (7.0%). The excess near the edge is the blunt
-    # front: the bed stress is resolved at the first cell's centre, so a front a few cells high
-    # must be steeper to yield, and the nose stays a few cells high (the planar slump below
-    # reaches the law; README, "Slump"). Inside 0.5 R the sample stopped below yield.
+    # 7.5 Pa R -4.7%, rings +2, +4, +6, +9, +13% (6.9%). Beyond 0.6 R the law holds
+    # locally (h^2 + 2 tau_y r/(rho g) constant), but for an R 7% beyond the footprint: the front
+    # ends in a step ~4 tau_y/(rho g) high (the same at dx = 0.78 mm; cause not found). The
+    # planar slump below reaches the law. Inside 0.5 R the sample stopped below yield.
     assert np.abs(errs).mean() < 0.12 and np.abs(errs).max() < 0.22
 
 

@@ -380,7 +380,8 @@ def init_new_interface(F, base, G, shape, band, flag, mom):
 def excess_shares(F, base, G, shape, band, flag, mass, share):
     """Excess mass share of each converted band cell: (m - rho) for TO_FLUID, m for TO_GAS,
     divided by the number of receiving neighbours (interface after the conversion).
-    A TO_FLUID cell with no receiver keeps its mass by scaling its populations to rho = m; a
+    A TO_FLUID cell with no receiver keeps its excess by scaling its populations to rho = m
+    when m >= rho, and is REVERTED (stays interface, populations as they are) when m < rho; a
     TO_GAS cell with none is REVERTED: it stays interface, its populations reset to rest.
     Reads F, flag, mass. Writes share (band cells; 0 if not converted), F of scaled and
     reverted cells, flag of reverted cells."""
@@ -398,7 +399,12 @@ def excess_shares(F, base, G, shape, band, flag, mass, share):
                 n += 1
         if f == TO_FLUID:
             rho = cell_density(F, base, G, x)
-            if n == 0:
+            if n == 0 and mass[x] < rho:
+                # An enclosed pocket (no gas neighbour, nobody to take its deficit): scaling
+                # its populations to rho = m would make a rarefaction that blows up (a gas
+                # pocket closing at 0.1 fill gave rho 0.4). It stays interface as it is.
+                flag[x] = REVERTED
+            elif n == 0:
                 s = mass[x] / rho
                 for q in range(19):
                     F[base + q * G + x] *= s
