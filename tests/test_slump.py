@@ -28,6 +28,23 @@ def final_shape(out):
     return omega, R, h, r
 
 
+def band_errors(h, r, R, tau_y, hf=0.0):
+    """Relative error of the mean height in bands of 0.1 R from 0.3 R to 0.8 R (away from the
+    centre and the edge) against h = sqrt(hf^2 + 2 tau_y (R - r) / (rho g)); r: the radius
+    (or the distance from the symmetry plane) of each entry of h."""
+    errs = []
+    for lo in (0.3, 0.4, 0.5, 0.6, 0.7):
+        band = (r >= lo * R) & (r < (lo + 0.1) * R)
+        errs.append(h[band].mean() / math.sqrt(hf**2 + 2 * tau_y * (R - r[band].mean()) / (RHO * G)) - 1)
+    return np.array(errs)
+
+
+def front_step(tau_y):
+    """Height a plastic front can stand at: the critical height of a vertical cut in a cohesive
+    (Tresca) material, 3.83 c / (rho g) with c = tau_y (Taylor 1948)."""
+    return 3.83 * tau_y / (RHO * G)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("tau_y", [5.0, 7.5])
 def test_slump_spreading_limit(tmp_path, tau_y):
@@ -37,19 +54,19 @@ def test_slump_spreading_limit(tmp_path, tau_y):
     R_theory = (225 * RHO * G * omega**2 / (128 * math.pi**2 * tau_y)) ** 0.2
     print(f"tau_y = {tau_y} Pa: R = {R * 1e3:.1f} mm, theory {R_theory * 1e3:.1f} mm")
     assert abs(R / R_theory - 1) < 0.10
-    # profile away from the centre and the edge, by rings of 0.1 R
-    errs = []
-    for lo in (0.3, 0.4, 0.5, 0.6, 0.7):
-        ring = (r >= lo * R) & (r < (lo + 0.1) * R)
-        rm = r[ring].mean()
-        errs.append(h[ring].mean() / math.sqrt(2 * tau_y * (R - rm) / (RHO * G)) - 1)
+    errs = band_errors(h, r, R, tau_y)
     print("profile errors", np.round(errs, 3))
     # measured (2 ranks, dx = 1 mm, at rest): 5 Pa R -4.9%, rings -1, +2, +6, +11, +17% (7.3%);
     # 7.5 Pa R -4.7%, rings +2, +4, +6, +9, +13% (6.9%). Beyond 0.6 R the law holds
-    # locally (h^2 + 2 tau_y r/(rho g) constant), but for an R 7% beyond the footprint: the front
-    # ends in a step ~4 tau_y/(rho g) high (the same at dx = 0.78 mm; cause not found). The
-    # planar slump below reaches the law. Inside 0.5 R the sample stopped below yield.
+    # locally (h^2 + 2 tau_y r/(rho g) constant) but for an R 7% beyond the footprint: the front
+    # stands as a step about 4 tau_y/(rho g) high (the same at dx = 0.78 mm), which the
+    # thin-layer limit leaves out (README, "Slump").
     assert np.abs(errs).mean() < 0.12 and np.abs(errs).max() < 0.22
+    # With the front standing as a plastic step (front_step: 3.83 tau_y / (rho g)) the rest
+    # follows h^2 = h_f^2 + 2 tau_y (R - r) / (rho g), with no fitted parameter.
+    errs_step = band_errors(h, r, R, tau_y, front_step(tau_y))
+    print("profile errors with the front step", np.round(errs_step, 3))
+    assert np.abs(errs_step).mean() < 0.06 and np.abs(errs_step).max() < 0.10
 
 
 PLANAR = os.path.join(REPO, "tests", "scenes", "slump_planar.toml")
@@ -77,12 +94,12 @@ def test_planar_slump_reaches_the_spreading_limit(tmp_path, tau_y, block):
     L = (fill[:, :, 0] >= 0.5).sum() / fill.shape[1] * dx  # footprint
     L_theory = (3 * area / (2 * math.sqrt(2 * tau_y / (RHO * G)))) ** (2 / 3)
     x = (np.arange(h.size) + 0.5) * dx
-    errs = []
-    for lo in (0.3, 0.4, 0.5, 0.6, 0.7):
-        band = (x >= lo * L) & (x < (lo + 0.1) * L)
-        errs.append(h[band].mean() / math.sqrt(2 * tau_y * (L - x[band].mean()) / (RHO * G)) - 1)
+    errs = band_errors(h, x, L, tau_y)
     print(f"tau_y = {tau_y} Pa: L = {L * 1e3:.1f} mm, theory {L_theory * 1e3:.1f} mm; profile errors", np.round(errs, 3))
     # measured (2 ranks, dx = 1 mm, 10 s): 2.5 Pa L -1.2%, bands within 1.8% on average;
     # 5 Pa L +0.0% (at rest since 8 s), bands -2, 0, +2, +4, +6% (3.0%)
     assert abs(L / L_theory - 1) < 0.03
     assert np.abs(errs).mean() < 0.05 and np.abs(errs).max() < 0.08
+    errs_step = band_errors(h, x, L, tau_y, front_step(tau_y))
+    print("profile errors with the front step", np.round(errs_step, 3))
+    assert np.abs(errs_step).mean() < 0.04
