@@ -87,7 +87,9 @@ interface_exchange.__doc__ = """Mass exchange and gas reconstruction of the inte
     from fluid, mean fill from interface, 0 from gas) and wall_dm, the mass of their wall
     links (set by Links.fill, kernels.boundary.fill_links), and writes into the gas
     slots they will pull, (q, x - c_q) of copy `src`, the reconstruction
-    boundary.gas_link at the gas density and the cell's velocity. Each gas slot
+    boundary.gas_link at the cell's velocity and the gas density taken at the surface
+    (boundary.surface_plane, gas_link_density: the gas pressure acts where the fill puts the
+    surface, not half a cell beyond the interface cell). Each gas slot
     is pulled by one cell only, so the streaming kernels then treat an interface cell like
     a fluid cell."""
 
