@@ -139,7 +139,8 @@ def fill_links(F, base, G, sx, sy, sz, cell_start, link_x, link_code, link_src, 
 
     Free surface (fs true; otherwise wall_dm, phi are not touched): a free-slip link of an
     interface cell whose source is gas is the mirror image of a gas link and is reconstructed
-    like one (gas_link, as in kernels.freesurface.interface_exchange). wall_dm[x] of each interface cell with links is
+    like one (gas_link at gas_link_density, as in kernels.freesurface.interface_exchange).
+    wall_dm[x] of each interface cell with links is
     set to the mass its wall links bring in for the next streaming: what enters minus what
     leaves, for a free-slip link from an interface source weighted by the mean fill (the
     mirror image of an interface-interface link); 0 through no-slip and gas-sourced links.

@@ -12,8 +12,10 @@ into it (kernels.boundary.fill_links): 0 for no-slip; for a free-slip wall the p
 reflected from the neighbour s along the wall, so the pair (x, s) exchanges mass as
 neighbours do; for an open face the inflow, booked in boundary_mass_in. The exchange is
 antisymmetric per link pair, so it conserves mass to round-off. Converted cells hand their
-excess (m - rho when filled, m when emptied) in equal shares to the neighbours that are interface cells after the conversion; receivers gather
-their shares (a deterministic sum in direction order, independent of the decomposition).
+excess (m - rho when filled, m when emptied) in equal shares to the neighbours that are
+interface cells after the conversion; receivers gather their shares (a deterministic sum in
+direction order, independent of the decomposition). Gas links are reconstructed at the gas
+pressure taken at the surface (kernels.boundary.surface_plane, gas_link_density).
 F layout and cell numbering: see codegen.py (x fastest; `base` = 19 G copy). Per-cell
 fields (flag, mass, phi, ...) are passed as flat views of the Fortran-ordered ghosted arrays,
 indexed by the same flat cell index; `shape` is the ghosted block shape.
@@ -175,7 +177,8 @@ def mark(F, base, G, shape, cells, flag, mass, phi, eps, lonely, new, conv):
     """Mark interface cells to convert. Reads F copy `base`, mass, flag. Writes flag of the
     listed cells: filled (m > (1 + eps) rho) -> TO_FLUID; emptied (m < -eps rho) -> TO_GAS.
     An interface cell with no gas neighbour fills whatever its mass (else a half-full cell
-    enclosed by liquid never fills: net flux zero at rest; its deficit goes to the neighbours),
+    enclosed by liquid never fills: net flux zero at rest; its deficit goes to the neighbours,
+    and with no interface neighbour to take it, excess_shares leaves it interface),
     one with no fluid neighbour and m < lonely rho empties (removes stray interface cells,
     Thuerey 2007), and so does an isolated one (no liquid neighbour: a one-cell droplet).
     Writes phi = m / rho of the cells that stay interface (the converted ones and their
