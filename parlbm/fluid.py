@@ -11,7 +11,7 @@ import numpy as np
 from decomposition.halo import HaloExchange
 from parlbm import boundaries
 from parlbm.kernels import boundary as kb
-from parlbm.kernels.codegen import stream_collide_kernels
+from parlbm.kernels.codegen import stream_collide_kernels, wants_prefetch
 from parlbm.lattice import C, Q
 
 TRT_MAGIC = 3.0 / 16.0
@@ -46,14 +46,15 @@ class Fluid:
         self.pending_inflow = 0.0
         self.parity = 0
         self.rheology = rheology  # parlbm.rheology.Rheology or None (constant tau)
+        prefetch = wants_prefetch(self.F.nbytes * sub.grid.size)
         if rheology is None:
-            self.kernels = stream_collide_kernels(self.shape)
+            self.kernels = stream_collide_kernels(self.shape, prefetch)
             self.tau_field = np.full(1, tau)
             self.rparams = np.zeros(1)
         else:
             from parlbm.kernels.codegen_rheology import rheology_kernels
 
-            self.kernels = rheology_kernels(self.shape, rheology)
+            self.kernels = rheology_kernels(self.shape, rheology, prefetch)
             self.tau_field = rheology.allocate_tau(self.G)  # stateful: Newton start of the next step
             self.rparams = rheology.params()
         self.halos = [HaloExchange(sub, self.copy(p), stencil=C) for p in (0, 1)]

@@ -112,3 +112,44 @@ def test_hydrostatic_column():
     exact = rho_mean * g_si * (z[-1] - z)
     assert np.abs(dp[:-1] / exact[:-1] - 1).max() < 0.005
     assert np.abs(u).max() < 1e-6  # lattice units: at rest
+
+
+@pytest.mark.parametrize("rheology", [None, "bingham"])
+def test_prefetching_kernels_give_the_same_bits(rheology):
+    """The stream-collide kernels with the next-run prefetch (blocks beyond the last-level
+    cache: codegen.wants_prefetch) write the same bits as those without, on runs of cells
+    separated by gaps (where the prefetch acts)."""
+    from parlbm.kernels.codegen import stream_collide_kernels
+    from parlbm.kernels.codegen_rheology import rheology_kernels
+    from parlbm.boundaries import run_chunks
+    from parlbm.rheology import Rheology
+
+    shape = (40, 9, 8)
+    G = int(np.prod(shape))
+    rng = np.random.default_rng(3)
+    F = 1.0 / 19 + 1e-3 * rng.standard_normal(2 * 19 * G)
+    starts, lens = [], []
+    for k in range(1, 7):
+        for j in range(1, 8):
+            row = shape[0] * (j + shape[1] * k)
+            starts += [row + 1, row + 20]  # two runs per row, 12 cells apart
+            lens += [7, 1 + (j + k) % 18]
+    run_start, run_len = np.array(starts, dtype=np.int64), np.array(lens, dtype=np.int64)
+    chunk = run_chunks(run_len, 4)
+    out = []
+    for prefetch in (False, True):
+        Fp = F.copy()
+        if rheology is None:
+            k = stream_collide_kernels(shape, prefetch)[0]
+            k(Fp, run_start, run_len, chunk, 1.0 / 0.8, 1.0 / 0.6, 0.0, 0.0, -1e-5)
+        else:
+            rh = Rheology(model=rheology, tau0=0.8, tau_y=2e-5)
+            k = rheology_kernels(shape, rh, prefetch)[0]
+            tau = np.full(G, 0.8)
+            k(Fp, run_start, run_len, chunk, tau, np.zeros(chunk.size, dtype=np.int64), rh.params(), 0.0, 0.0, -1e-5)
+        out.append(Fp)
+    from parlbm.kernels import codegen
+    assert "prefetch_read(F" in codegen.module_source(shape, True)
+    assert "prefetch_read(F" not in codegen.module_source(shape, False)
+    assert not np.array_equal(out[0], F)
+    assert np.array_equal(out[0], out[1])
