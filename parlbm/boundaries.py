@@ -124,6 +124,7 @@ class Links:
 
     def __init__(self, flag, bid, table: BoundaryTable):
         self.sx, self.sy, self.sz = cell_strides(flag.shape)
+        self.shape = tuple(int(v) for v in flag.shape)
         # Every non-solid interior cell gets its links (gas cells too: a free surface may
         # reach them later); solids are static, so the list is built once.
         fluid = np.zeros(flag.shape, dtype=bool, order="F")
@@ -162,6 +163,9 @@ class Links:
             mirrored = MIRROR[self.q[special], axis]
             self.qs[special] = np.where(self.kind[special] == kb.FREE_SLIP, mirrored, self.q[special])
         self.code = self.q + 32 * self.kind + 256 * self.bid  # packed for fill_links
+        ncell = self.cell_start.size - 1
+        self.all_cells = np.arange(max(ncell, 0), dtype=np.int64)
+        self.cells = self.all_cells  # the link cells fill() visits (a free surface sets it)
         self.table = table
         # Links through which mass can cross the domain boundary.
         face = (self.bid >= 1) & (self.bid <= 6)
@@ -177,8 +181,8 @@ class Links:
     def fill(self, F, base, G, flag):
         """Write the solid slots of copy `base` (see kernels.boundary.fill_links); with a free
         surface attached (`attach_free_surface`), also the wall mass of the interface cells. Local."""
-        kb.fill_links(F, base, G, self.sx, self.sy, self.sz, self.cell_start, self.x, self.code, self.src, self.qs,
-                      self.table.u, self.table.rho, flag.ravel(order="K"), *self.fs_args)
+        kb.fill_links(F, base, G, self.sx, self.sy, self.sz, self.cells, self.cell_start, self.x, self.code, self.src,
+                      self.qs, self.table.u, self.table.rho, flag.ravel(order="K"), *self.fs_args)
 
     fs_args = (False, np.zeros(1), np.zeros(1), 1.0, 0.0, 0.0, 0.0)
 
@@ -186,6 +190,11 @@ class Links:
         """From now on `fill` reconstructs gas-sourced free-slip links of interface cells and
         sets wall_dm (flat, per cell) from their wall links; phi (flat) is their fill."""
         self.fs_args = (True, wall_dm, phi, float(rho_gas), *(float(v) for v in g))
+        # The free surface lists the wetted link cells each step (runs_and_interface), by
+        # z-plane: the link cells of plane k are [plane_start[k], plane_start[k + 1]).
+        self.cell_x = self.x[self.cell_start[:-1]]
+        self.plane_start = np.searchsorted(self.cell_x, np.arange(self.shape[2] + 1) * self.sz).astype(np.int64)
+        self.wet_buf = np.zeros(self.cell_x.size, dtype=np.int64)
 
     def inflow(self, F, base, G, flag) -> float:
         """Mass (lattice) the next streaming brings in through open faces (velocity faces with

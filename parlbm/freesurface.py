@@ -111,8 +111,11 @@ class FreeSurface:
         # gas links are reconstructed into the gas slots first); the generated kernels then
         # do the same TRT + Guo collision that interface_collide does.
         merge = fl.rheology is None
-        nr, ni, nl, ng, nf = kf.runs_and_interface(self.shape_arr, self.flat["flag"], self.flag64, merge, self.run_start,
-                                                   self.run_len, self.icells_buf, self.lone_buf, self.ghosts_buf)
+        links = fl.links
+        nr, ni, nl, ng, nf, nw = kf.runs_and_interface(self.shape_arr, self.flat["flag"], self.flag64, merge,
+                                                       self.run_start, self.run_len, self.icells_buf, self.lone_buf,
+                                                       self.ghosts_buf, links.cell_x, links.plane_start, links.wet_buf)
+        links.cells = links.wet_buf[:nw]
         fl.run_start = self.run_start[:nr]
         fl.run_len = self.run_len[:nr]
         fl.run_chunk = boundaries.run_chunks(fl.run_len)

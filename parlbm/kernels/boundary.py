@@ -17,6 +17,7 @@ to no-slip.) F layout and cell numbering (x fastest): see codegen.py; `base` = 1
 import numba
 import numpy as np
 
+from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
 
 NO_SLIP, VELOCITY, FREE_SLIP, PRESSURE, OUTFLOW = 0, 1, 2, 3, 4
@@ -38,7 +39,9 @@ def _unrolled_sources():
                                              for q, c in enumerate(C[:, a]) if c != 0) for a in range(3)]
     moments = "\n".join(["def cell_moments(F, base, G, x):", *loads, rho, *mom, "    return rho, jx, jy, jz"])
     density = "\n".join(["def cell_density(F, base, G, x):", *loads, rho, "    return rho"])
-    return moments + "\n\n\n" + density + "\n"
+    prefetch = "\n".join(["def prefetch_cell(F, base, G, x):",
+                          *(f"    prefetch_read(F, base + {q} * G + x)" for q in range(19))])
+    return moments + "\n\n\n" + density + "\n\n\n" + prefetch + "\n"
 
 
 exec(_unrolled_sources())
@@ -46,6 +49,10 @@ cell_moments = numba.njit(inline="always")(cell_moments)  # noqa: F821
 cell_moments.__doc__ = """(rho, jx, jy, jz): density and momentum of the populations of flat cell x in the copy
 at `base` (summed in q order)."""
 cell_density = numba.njit(inline="always")(cell_density)  # noqa: F821
+prefetch_cell = numba.njit(inline="always")(prefetch_cell)  # noqa: F821
+prefetch_cell.__doc__ = """Ask for the cache lines of the 19 populations of flat cell x in the copy at `base`
+(kernels.prefetch): a kernel over scattered cells (the interface) calls it for a cell a few
+ahead in its list, so that their loads overlap its work instead of waiting one cell at a time."""
 
 
 @numba.njit(inline="always")
@@ -130,12 +137,14 @@ def chunk_runs(run_len, nchunks, out):
 
 
 @numba.njit(parallel=True, cache=True)
-def fill_links(F, base, G, sx, sy, sz, cell_start, link_x, link_code, link_src, link_qs, wall_u, wall_rho, flag,
-               fs, wall_dm, phi, rho_gas, gx, gy, gz):
+def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, link_src, link_qs, wall_u, wall_rho,
+               flag, fs, wall_dm, phi, rho_gas, gx, gy, gz):
     """Reads F copy at `base` (fluid cells), flag (flat; a free-slip / outflow source that is
-    not liquid now falls back to no-slip); writes the solid slots (q, x - c_q) of that copy.
-    The links of one cell are link_x[cell_start[c]:cell_start[c + 1]]; link_code = q + 32 kind
-    + 256 boundary id (one load per link).
+    not liquid now falls back to no-slip); writes the solid slots (q, x - c_q) of that copy,
+    for the link cells c listed in `cells` (all of them; in a free-surface run the fluid and
+    interface ones, which kernels.freesurface.runs_and_interface lists). The links of cell c
+    are link_x[cell_start[c]:cell_start[c + 1]]; link_code = q + 32 kind + 256 boundary id
+    (one load per link).
 
     Free surface (fs true; otherwise wall_dm, phi are not touched): a free-slip link of an
     interface cell whose source is gas is the mirror image of a gas link and is reconstructed
@@ -145,7 +154,15 @@ def fill_links(F, base, G, sx, sy, sz, cell_start, link_x, link_code, link_src, 
     leaves, for a free-slip link from an interface source weighted by the mean fill (the
     mirror image of an interface-interface link); 0 through no-slip and gas-sourced links.
     The pair (x, s) of a free-slip link exchanges exactly opposite amounts."""
-    for c in numba.prange(cell_start.shape[0] - 1):
+    n = cells.shape[0]
+    for t in numba.prange(n):
+        c = cells[t]
+        if t + 8 < n:  # the loads of a later cell overlap this one's work (scattered cells)
+            ca = cells[t + 8]
+            for l in range(cell_start[ca], cell_start[ca + 1]):
+                q = link_code[l] & 31
+                prefetch_read(F, base + _OPP[q] * G + link_x[l])
+                prefetch_write(F, base + q * G + link_x[l] - (_C[q, 0] * sx + _C[q, 1] * sy + _C[q, 2] * sz))
         x0 = link_x[cell_start[c]]
         fx = flag[x0]
         if fx != 1 and fx != 2:  # gas (free surface): nobody pulls through these links now

@@ -23,12 +23,16 @@ indexed by the same flat cell index; `shape` is the ghosted block shape.
 import numba
 import numpy as np
 
-from parlbm.kernels.boundary import cell_density, cell_moments, gas_link, gas_link_density, surface_plane
+from parlbm.kernels.boundary import (cell_density, cell_moments, gas_link, gas_link_density, prefetch_cell,
+                                     surface_plane)
+from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
 from parlbm.rheology import P_MAGIC, P_TAU0
 
 GAS, FLUID, INTERFACE, SOLID = 0, 1, 2, 3
 TO_FLUID, TO_GAS, NEW_IF, IF_FROM_FLUID, REVERTED = 5, 6, 7, 8, 9
+
+AHEAD = 16  # kernels over the interface cells ask for the populations of the cell this far ahead
 
 _C = C.copy()
 _OPP = OPPOSITE.copy()
@@ -52,8 +56,16 @@ def _interface_exchange_source():
     compiler must assume may alias them). Same operations in the same order as the loop
     over q (moments as in boundary.cell_moments): the same bits."""
     lines = ["def interface_exchange(F, src, G, sx, sy, sz, cells, flag, mass, phi, wall_dm, rho_gas, gx, gy, gz):",
-             "    for t in numba.prange(cells.shape[0]):",
-             "        x = cells[t]"]
+             "    n = cells.shape[0]",
+             "    for t in numba.prange(n):",
+             "        x = cells[t]",
+             "        if t + AHEAD < n:",  # the loads of a later cell overlap this one's work
+             "            xa = cells[t + AHEAD]",
+             "            prefetch_cell(F, src, G, xa)",
+             "            prefetch_read(phi, xa)",
+             "            prefetch_write(mass, xa)"]
+    lines += [f"            prefetch_read(F, src + {q} * G + xa - ({int(C[q, 0])} * sx + {int(C[q, 1])} * sy"
+              f" + {int(C[q, 2])} * sz))" for q in range(1, 19)]
     lines += [f"        f{q} = F[src + {q} * G + x]" for q in range(19)]
     lines.append("        r0 = " + " + ".join(f"f{q}" for q in range(19)))
     for a, n in enumerate("xyz"):
@@ -185,8 +197,14 @@ def mark(F, base, G, shape, cells, flag, mass, phi, eps, lonely, new, conv):
     neighbours get theirs in gather_and_finalise) and the marked cells into `conv`, in list
     order. `new` (uint8, at least len(cells)) is scratch space. Returns the number marked."""
     sx, sy, sz = 1, shape[0], shape[0] * shape[1]
-    for t in numba.prange(cells.shape[0]):
+    n = cells.shape[0]
+    for t in numba.prange(n):
         x = cells[t]
+        if t + AHEAD < n:
+            xa = cells[t + AHEAD]
+            prefetch_cell(F, base, G, xa)
+            prefetch_read(mass, xa)
+            prefetch_write(phi, xa)
         rho = cell_density(F, base, G, x)
         m = mass[x]
         has_gas = False
@@ -481,10 +499,23 @@ def gather_and_finalise(F, base, G, shape, band, flag, mass, share, flag_out, ph
 
 
 @numba.njit(inline="always")
-def _ghost_interface(flag, x, ghosts, ng):
-    if flag[x] == INTERFACE:
-        ghosts[ng] = x
-        ng += 1
+def _ghost_interfaces(flag, flag64, lo, hi, ghosts, ng):
+    """Appends the INTERFACE cells of flat indices [lo, hi) to ghosts; skips 8 cells at a
+    time through flag64 (the flags as uint64 words) where no byte of a word is INTERFACE."""
+    ones = np.uint64(0x0101010101010101)
+    highs = np.uint64(0x8080808080808080)
+    pattern = np.uint64(INTERFACE) * ones
+    i = lo
+    while i < hi:
+        if i % 8 == 0 and i + 8 <= hi and (i >> 3) < flag64.shape[0]:
+            v = flag64[i >> 3] ^ pattern  # a zero byte where the flag is INTERFACE
+            if ((v - ones) & ~v & highs) == 0:
+                i += 8
+                continue
+        if flag[i] == INTERFACE:
+            ghosts[ng] = i
+            ng += 1
+        i += 1
     return ng
 
 
@@ -554,19 +585,24 @@ def _scan_row(flag, flag64, merge, row, nx, sx, sy, sz, run_start, run_len, icel
 
 
 @numba.njit(parallel=True, cache=True)
-def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, lone, ghosts):
+def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, lone, ghosts, cell_x, plane_start,
+                       wet):
     """Runs along x of the cells the generated kernels stream and collide, the list of
     INTERFACE cells (interior), in (k, j, i) order, and the INTERFACE cells of the ghost
     layer. `flag64` views the flags' first len // 8 * 8 bytes as uint64. Runs hold FLUID
     cells and, with `merge`, the INTERFACE cells that have a FLUID neighbour; `lone` gets the
     other interface cells (interface_collide takes them). Writes into the preallocated
     arrays (run_start, run_len: at least nz * ny * (nx // 2 + 1); icells, lone: the cell
-    count); returns (runs, interface cells, lone cells, ghost interface cells, fluid cells).
+    count); returns (runs, interface cells, lone cells, ghost interface cells, fluid cells,
+    wetted link cells). The wetted link cells: the indices c of the link cells (flat cell
+    cell_x[c], sorted; those of plane k are [plane_start[k], plane_start[k + 1])) that are
+    FLUID or INTERFACE, into wet (as long as cell_x): Links.fill visits only those, so its
+    threads share the wetted walls, not the walls of the whole block.
     Threads scan z-planes into their own parts of the arrays, which are then compacted."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     sx, sy, sz = 1, nx, nx * ny
     rcap = ny * (nx // 2 + 1)  # runs of one plane at most
-    counts = np.zeros((nz, 4), dtype=np.int64)
+    counts = np.zeros((nz, 5), dtype=np.int64)
     for k in numba.prange(1, nz - 1):
         nr = k * rcap
         ni = k * nx * ny
@@ -579,10 +615,18 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
         counts[k, 1] = ni - k * nx * ny
         counts[k, 2] = nl - k * nx * ny
         counts[k, 3] = nf
+        nw = plane_start[k]
+        for c in range(plane_start[k], plane_start[k + 1]):
+            f = flag[cell_x[c]]
+            if f == FLUID or f == INTERFACE:
+                wet[nw] = c
+                nw += 1
+        counts[k, 4] = nw - plane_start[k]
     nr = 0
     ni = 0
     nl = 0
     nf = 0
+    nw = 0
     for k in range(1, nz - 1):  # compact in plane order (moves go down only)
         for t in range(counts[k, 0]):
             run_start[nr + t] = run_start[k * rcap + t]
@@ -591,6 +635,9 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
             icells[ni + t] = icells[k * nx * ny + t]
         for t in range(counts[k, 2]):
             lone[nl + t] = lone[k * nx * ny + t]
+        for t in range(counts[k, 4]):
+            wet[nw + t] = wet[plane_start[k] + t]
+        nw += counts[k, 4]
         nr += counts[k, 0]
         ni += counts[k, 1]
         nl += counts[k, 2]
@@ -600,9 +647,8 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
         for j in range(ny):
             row = nx * (j + ny * k)
             if k == 0 or k == nz - 1 or j == 0 or j == ny - 1:
-                for i in range(nx):
-                    ng = _ghost_interface(flag, row + i, ghosts, ng)
+                ng = _ghost_interfaces(flag, flag64, row, row + nx, ghosts, ng)
             else:
-                ng = _ghost_interface(flag, row, ghosts, ng)
-                ng = _ghost_interface(flag, row + nx - 1, ghosts, ng)
-    return nr, ni, nl, ng, nf
+                ng = _ghost_interfaces(flag, flag64, row, row + 1, ghosts, ng)
+                ng = _ghost_interfaces(flag, flag64, row + nx - 1, row + nx, ghosts, ng)
+    return nr, ni, nl, ng, nf, nw
