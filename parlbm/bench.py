@@ -175,35 +175,40 @@ def main_bench(args) -> int:
         bw[th] = triad_bandwidth(th, n=1 << (20 if args.quick else 26))
         print(f"  STREAM triad, {th} thread(s): {bw[th]:.1f} GB/s")
     res["bandwidth_gbs"] = {str(k): v for k, v in bw.items()}
-    plan = []
+    plan = []  # (case, precision, ranks, threads, size)
     for case in ("periodic", "walled"):
         for prec in ("float64", "float32"):
             for th in sorted({1, cores}):
-                plan.append((case, prec, 1, th))
-            plan.append((case, prec, 2, 1))
-    plan.append(("solid90", "float64", 1, cores))
-    plan.append(("dambreak", "float64", 1, cores))
-    plan.append(("dambreak", "float64", 2, 1))
-    plan.append(("tank3d", "float64", 1, cores))
-    plan.append(("dambreak3d", "float64", 1, cores))
-    plan.append(("dambreak3d", "float64", 2, 1))
-    print(f"  {'case':9s} {'prec':7s} {'ranks':>5s} {'thr':>3s} {'MLUPS':>7s} {'roofline':>8s} {'ms/step':>8s} {'B/cell':>7s}")
-    for case, prec, ranks, th in plan:
+                plan.append((case, prec, 1, th, n))
+            plan.append((case, prec, 2, 1, n))
+    plan.append(("solid90", "float64", 1, cores, n))
+    plan.append(("dambreak", "float64", 1, cores, n))
+    plan.append(("dambreak", "float64", 2, 1, n))
+    # The 3-D tank at n (n = 128: 82 MB of populations, which may fit a large last-level
+    # cache) and at 2n (690 MB: from memory, like the periodic box).
+    for size in (n, 2 * n):
+        plan.append(("tank3d", "float64", 1, cores, size))
+        plan.append(("dambreak3d", "float64", 1, cores, size))
+    plan.append(("dambreak3d", "float64", 2, 1, n))
+    print(f"  {'case':10s} {'size':>4s} {'prec':7s} {'ranks':>5s} {'thr':>3s} {'MLUPS':>7s} {'roofline':>8s} "
+          f"{'ms/step':>8s} {'B/cell':>7s}")
+    for case, prec, ranks, th, size in plan:
         if only and case not in only:
             continue
         if ranks == 1:
             numba.set_num_threads(th)
-            r = time_case(case, n, prec, steps)
+            r = time_case(case, size, prec, steps)
         else:
-            r = _mpi_case(case, n, prec, steps, ranks)
+            r = _mpi_case(case, size, prec, steps, ranks)
         itemsize = 8 if prec == "float64" else 4
         bw_all = bw[min(cores, max(bw))]
         r["roofline_mlups"] = bw_all * 1e9 / (2 * Q * itemsize) / 1e6
         r["roofline_fraction"] = r["mlups"] / r["roofline_mlups"]
         res["cases"].append(r)
-        print(f"  {case:9s} {prec:7s} {ranks:5d} {r['threads']:3d} {r['mlups']:7.1f} {r['roofline_fraction']:8.0%} "
-              f"{1e3 * r['seconds_per_step']:8.2f} {r['bytes_per_cell']:7.0f}", flush=True)
-    by = {(c["case"], c["precision"], c["ranks"], c["threads"]): c for c in res["cases"]}
+        print(f"  {case:10s} {size:4d} {prec:7s} {ranks:5d} {r['threads']:3d} {r['mlups']:7.1f} "
+              f"{r['roofline_fraction']:8.0%} {1e3 * r['seconds_per_step']:8.2f} {r['bytes_per_cell']:7.0f}", flush=True)
+    by = {(c["case"], c["precision"], c["ranks"], c["threads"]): c for c in res["cases"] if c["n"] == n}
+    big = {c["case"]: c for c in res["cases"] if c["n"] == 2 * n}
     summary = {}
     k1, k2 = ("periodic", "float64", 1, cores), ("periodic", "float64", 2, 1)
     if k1 in by and k2 in by:
@@ -223,6 +228,8 @@ def main_bench(args) -> int:
     if kd3 in by and kt3 in by:
         # the same against the fluid kernel on the same tank (walls and all), filled
         summary["freesurface3d_cost_per_cell_same_tank"] = by[kt3]["mlups"] / by[kd3]["mlups"]
+    if "tank3d" in big and "dambreak3d" in big:
+        summary["freesurface3d_cost_per_cell_same_tank_2n"] = big["tank3d"]["mlups"] / big["dambreak3d"]["mlups"]
     res["summary"] = summary
     for k, v in summary.items():
         print(f"  {k}: {v:.2f}")
