@@ -66,10 +66,10 @@ class FreeSurface:
         self.band_buf = np.zeros(G, dtype=np.int64)
         self.band_mark = np.zeros(G, dtype=np.uint8)
         self.mark_new = np.zeros(G, dtype=np.uint8)  # scratch of kf.mark
-        self.work = np.zeros((0, Q))
         self.iclipped = np.zeros(0, dtype=np.int64)
         self.tau_flat = fl.tau_field if fl.rheology is not None else np.zeros(1)
         self.wall_dm = np.zeros(fl.G)  # mass through each interface cell's wall links (Links.fill)
+        self.rho_in = np.zeros(fl.G)  # density each interface cell streams in (interface_exchange, for mark)
         fl.links.attach_free_surface(self.wall_dm, self.flat["phi"], RHO_GAS, fl.g)
 
     # -- set-up ------------------------------------------------------------------------------
@@ -123,8 +123,6 @@ class FreeSurface:
         self.icells = self.icells_buf[:ni]
         self.lone = self.lone_buf[:nl]
         self.ghosts = self.ghosts_buf[:ng]
-        if self.work.shape[0] < nl:
-            self.work = np.zeros((max(nl, 2 * self.work.shape[0]), Q))
 
     # -- time step -----------------------------------------------------------------------------
     def step(self):
@@ -134,7 +132,7 @@ class FreeSurface:
         p = fl.parity
         src, dst = p * Q * G, (1 - p) * Q * G
         kf.interface_exchange(fl.F, src, G, sx, sy, sz, self.icells, f["flag"], f["mass"], f["phi"], self.wall_dm, RHO_GAS,
-                              *fl.g)
+                              *fl.g, self.rho_in)
         fl.collide_runs()
         rh = fl.rheology
         model = -1 if rh is None else rh.model_id
@@ -142,7 +140,7 @@ class FreeSurface:
             self.iclipped = np.zeros(2 * len(self.lone), dtype=np.int64)
         clipped = self.iclipped[: len(self.lone)]
         clipped[:] = 0
-        kf.interface_collide(fl.F, src, dst, G, sx, sy, sz, self.lone, f["flag"], self.work, fl.omp, fl.omm,
+        kf.interface_collide(fl.F, src, dst, G, sx, sy, sz, self.lone, f["flag"], fl.omp, fl.omm,
                              *fl.g, self.tau_flat, fl.rparams, model, rh is not None and rh.collision == "trt",
                              clipped)
         fl.parity = p = 1 - p
@@ -150,7 +148,7 @@ class FreeSurface:
         if self.needs_mom:  # overlapped with mark
             kf.shell_moments(fl.F, base, G, self.shape_arr, self.mom_sides, self.mom)
             self.h_mom.start()
-        nc = kf.mark(fl.F, base, G, self.shape_arr, self.icells, f["flag"], f["mass"], f["phi"], EPS, LONELY,
+        nc = kf.mark(self.rho_in, self.shape_arr, self.icells, f["flag"], f["mass"], f["phi"], EPS, LONELY,
                      self.mark_new, self.conv_buf)
         self.h_flag.start()
         if self.needs_mom:

@@ -55,7 +55,8 @@ def _interface_exchange_source():
     once into scalars (a loop would load them again after every gas-slot store, which the
     compiler must assume may alias them). Same operations in the same order as the loop
     over q (moments as in boundary.cell_moments): the same bits."""
-    lines = ["def interface_exchange(F, src, G, sx, sy, sz, cells, flag, mass, phi, wall_dm, rho_gas, gx, gy, gz):",
+    lines = ["def interface_exchange(F, src, G, sx, sy, sz, cells, flag, mass, phi, wall_dm, rho_gas, gx, gy, gz,",
+             "                       rho_in):",
              "    n = cells.shape[0]",
              "    for t in numba.prange(n):",
              "        x = cells[t]",
@@ -77,18 +78,24 @@ def _interface_exchange_source():
               "        dm = 0.0",
               "        phx = phi[x]",
               "        usq = 1.5 * (vx * vx + vy * vy + vz * vz)",
-              "        k, nx, ny, nz, d = surface_plane(flag, phi, x, sx, sy, sz, gx, gy, gz)"]
+              "        k, nx, ny, nz, d = surface_plane(flag, phi, x, sx, sy, sz, gx, gy, gz)",
+              "        rs = f0"]  # the density the cell streams in: its pulled populations summed in q order
     for q in range(1, 19):
         qb = int(OPPOSITE[q])
         lines += [f"        y = x - ({int(C[q, 0])} * sx + {int(C[q, 1])} * sy + {int(C[q, 2])} * sz)",
                   "        fy = flag[y]",
                   "        if fy == GAS:",
-                  f"            F[src + {q} * G + y] = gas_link({q}, gas_link_density({q}, rho_gas, k, nx, ny, nz, d), vx, vy, vz, usq, f{qb})",
-                  "        elif fy == FLUID:",
-                  f"            dm += F[src + {q} * G + y] - f{qb}",
-                  "        elif fy == INTERFACE:",
-                  f"            dm += 0.5 * (phx + phi[y]) * (F[src + {q} * G + y] - f{qb})"]
+                  f"            v = gas_link({q}, gas_link_density({q}, rho_gas, k, nx, ny, nz, d), vx, vy, vz, usq, f{qb})",
+                  f"            F[src + {q} * G + y] = v",
+                  "        else:",
+                  f"            v = F[src + {q} * G + y]",
+                  "            if fy == FLUID:",
+                  f"                dm += v - f{qb}",
+                  "            elif fy == INTERFACE:",
+                  f"                dm += 0.5 * (phx + phi[y]) * (v - f{qb})",
+                  "        rs = rs + v"]
     lines.append("        mass[x] += dm + wall_dm[x]")
+    lines.append("        rho_in[x] = rs")
     return "\n".join(lines) + "\n"
 
 
@@ -96,7 +103,10 @@ exec(compile(_interface_exchange_source(), __file__, "exec"))  # a real file nam
 interface_exchange = numba.njit(parallel=True, cache=True)(interface_exchange)  # noqa: F821
 interface_exchange.__doc__ = """Mass exchange and gas reconstruction of the interface cells, before streaming.
 
-    Reads F copy `src` (post-collision), flag, phi (fill of the previous step, ghosts too).
+    Reads F copy `src` (post-collision; solid slots filled), flag, phi (fill of the previous
+    step, ghosts too). Writes rho_in[x], the density each listed cell streams in (its 19
+    pulled populations, the gas ones reconstructed, summed in q order: the bits of the
+    stream-collide kernels' rho), for mark.
     Adds to `mass` of the listed interface cells the mass crossing their links (alpha = 1
     from fluid, mean fill from interface, 0 from gas) and wall_dm, the mass of their wall
     links (set by Links.fill, kernels.boundary.fill_links), and writes into the gas
@@ -108,85 +118,105 @@ interface_exchange.__doc__ = """Mass exchange and gas reconstruction of the inte
     a fluid cell."""
 
 
-@numba.njit(parallel=True, cache=True)
-def interface_collide(F, src, dst, G, sx, sy, sz, cells, flag, work, omp, omm, gx, gy, gz, tau, rparams,
-                      model_id, trt, clipped):
-    """Stream and collide the listed interface cells (after interface_exchange), for those the
+def _lin(q: int, v: tuple) -> str:
+    """c_q . (v0, v1, v2) with the zero terms left out (the same bits as the full sum: adding
+    a zero product and multiplying by +-1 are exact)."""
+    terms = [(int(c), x) for c, x in zip(C[q], v) if c != 0]
+    if not terms:
+        return "0.0"
+    out = ("-" if terms[0][0] < 0 else "") + terms[0][1]
+    for c, x in terms[1:]:
+        out += (" + " if c > 0 else " - ") + x
+    return "(" + out + ")"
+
+
+def _interface_collide_source():
+    """Source of interface_collide, unrolled over q like interface_exchange (the 19 pulled
+    populations stay in registers; cells a few ahead are prefetched). The same operations in
+    the same order as the loop over q it replaces: the same bits."""
+    L = ["def interface_collide(F, src, dst, G, sx, sy, sz, cells, flag, omp, omm, gx, gy, gz, tau, rparams,",
+         "                      model_id, trt, clipped):",
+         "    n = cells.shape[0]",
+         "    for t in numba.prange(n):",
+         "        x = cells[t]",
+         "        if t + AHEAD < n:",
+         "            xa = cells[t + AHEAD]"]
+    off = {q: f"({int(C[q, 0])} * sx + {int(C[q, 1])} * sy + {int(C[q, 2])} * sz)" for q in range(19)}
+    L += [f"            prefetch_read(F, src + {q} * G + xa - {off[q]})" for q in range(19)]
+    L += [f"        f{q} = F[src + {q} * G + x - {off[q]}]" for q in range(19)]
+    L.append("        nfluid = 0")  # counted without a branch per neighbour (their flags are random)
+    L += [f"        nfluid += flag[x - {off[q]}] == FLUID" for q in range(1, 19)]
+    L.append("        rho = " + " + ".join(f"f{q}" for q in range(19)))
+    for a, m in enumerate(("mx", "my", "mz")):
+        terms = [(int(C[q, a]), f"f{q}") for q in range(19) if C[q, a] != 0]
+        L.append(f"        {m} = 0.0 " + " ".join(("+ " if c > 0 else "- ") + f for c, f in terms))
+    L += [
+        "        # Interface cells with no fluid neighbour (droplets, film tips) cannot move their mass",
+        "        # by themselves; under gravity alone their velocity would grow without bound, so they",
+        "        # take no body force and move with their neighbours.",
+        "        g_on = 1.0 if nfluid > 0 else 0.0",
+        "        Fx = rho * gx * g_on",
+        "        Fy = rho * gy * g_on",
+        "        Fz = rho * gz * g_on",
+        "        wp = omp",
+        "        wm = omm",
+        "        if model_id >= 0:",
+        "            # The stress of an interface cell is not resolved (a third of its links are",
+        "            # reconstructed from the gas, and its own strain rate would make it an unyielded",
+        "            # skin): it takes the mean relaxation time of its fluid neighbours of the last step",
+        "            # (or the plastic / reference value), like the bulk just beneath it.",
+        "            ts = 0.0",
+        "            nt = 0",
+        "            for q in range(1, 19):",
+        "                y = x - _off(q, sx, sy, sz)",
+        "                if flag[y] == FLUID:",
+        "                    ts += tau[y]",
+        "                    nt += 1",
+        "            tl = ts / nt if nt > 0 else rparams[P_TAU0]",
+        "            tau[x] = tl",
+        "            clipped[t] = 0",
+        "            wp = 1.0 / tl",
+        "            wm = 1.0 / (0.5 + rparams[P_MAGIC] / (tl - 0.5)) if trt else wp",
+        "        ux = (mx + 0.5 * Fx) / rho",
+        "        uy = (my + 0.5 * Fy) / rho",
+        "        uz = (mz + 0.5 * Fz) / rho",
+        "        uF = ux * Fx + uy * Fy + uz * Fz",
+        "        sp = 1.0 - 0.5 * wp",
+        "        sm = 1.0 - 0.5 * wm",
+        "        u2 = 1.5 * (ux * ux + uy * uy + uz * uz)",
+    ]
+    u, fv = ("ux", "uy", "uz"), ("Fx", "Fy", "Fz")
+    for q in range(19):
+        w = float(W[q])
+        qb = int(OPPOSITE[q])
+        L += [f"        cu = {_lin(q, u)}",
+              f"        cb = {_lin(qb, u)}",
+              f"        cF = {_lin(q, fv)}",
+              f"        eq = {w!r} * rho * (1.0 + 3.0 * cu + 4.5 * cu * cu - u2)",
+              f"        eqb = {w!r} * rho * (1.0 + 3.0 * cb + 4.5 * cb * cb - u2)",
+              f"        F[dst + {q} * G + x] = (f{q} - wp * (0.5 * (f{q} + f{qb}) - 0.5 * (eq + eqb))"
+              f" - wm * (0.5 * (f{q} - f{qb}) - 0.5 * (eq - eqb))"
+              f" + sp * {w!r} * (9.0 * cu * cF - 3.0 * uF) + sm * {w!r} * 3.0 * cF)"]
+    return "\n".join(L) + "\n"
+
+
+exec(compile(_interface_collide_source(), __file__, "exec"))  # a real file name: numba can cache it
+interface_collide = numba.njit(parallel=True, cache=True)(interface_collide)  # noqa: F821
+interface_collide.__doc__ = """Stream and collide the listed interface cells (after interface_exchange), for those the
     generated kernels do not take: cells without a fluid neighbour, and every interface cell
     of a scene with a rheology.
 
     Reads F copy `src` (gas and solid slots filled), flag. Writes F copy `dst` of the listed
-    cells; `work` (at least len(cells) x 19) is scratch space.
-    Collision: TRT (BGK when omm == omp) with Guo forcing of the force rho g. With a rheology
-    (model_id >= 0) the relaxation time is the mean of the fluid neighbours' (stored in the
-    stateful flat `tau`); clipped[t] = 0 (never clipped). Otherwise omp, omm are used.
+    cells. Collision: TRT (BGK when omm == omp) with Guo forcing of the force rho g. With a
+    rheology (model_id >= 0) the relaxation time is the mean of the fluid neighbours' (stored
+    in the stateful flat `tau`); clipped[t] = 0 (never clipped). Otherwise omp, omm are used.
     """
-    for t in numba.prange(cells.shape[0]):
-        x = cells[t]
-        f = work[t]
-        nfluid = 0
-        for q in range(19):
-            y = x - _off(q, sx, sy, sz)
-            f[q] = F[src + q * G + y]
-            if q != 0 and flag[y] == FLUID:
-                nfluid += 1
-        rho = 0.0
-        mx = 0.0
-        my = 0.0
-        mz = 0.0
-        for q in range(19):
-            rho += f[q]
-            mx += f[q] * _C[q, 0]
-            my += f[q] * _C[q, 1]
-            mz += f[q] * _C[q, 2]
-        # Interface cells with no fluid neighbour (droplets, film tips) cannot move their mass
-        # by themselves; under gravity alone their velocity would grow without bound, so they
-        # take no body force and move with their neighbours.
-        g_on = 1.0 if nfluid > 0 else 0.0
-        Fx = rho * gx * g_on
-        Fy = rho * gy * g_on
-        Fz = rho * gz * g_on
-        wp = omp
-        wm = omm
-        if model_id >= 0:
-            # The stress of an interface cell is not resolved (a third of its links are
-            # reconstructed from the gas, and its own strain rate would make it an unyielded
-            # skin): it takes the mean relaxation time of its fluid neighbours of the last step
-            # (or the plastic / reference value), like the bulk just beneath it.
-            ts = 0.0
-            nt = 0
-            for q in range(1, 19):
-                y = x - _off(q, sx, sy, sz)
-                if flag[y] == FLUID:
-                    ts += tau[y]
-                    nt += 1
-            tl = ts / nt if nt > 0 else rparams[P_TAU0]
-            tau[x] = tl
-            clipped[t] = 0
-            wp = 1.0 / tl
-            wm = 1.0 / (0.5 + rparams[P_MAGIC] / (tl - 0.5)) if trt else wp
-        ux = (mx + 0.5 * Fx) / rho
-        uy = (my + 0.5 * Fy) / rho
-        uz = (mz + 0.5 * Fz) / rho
-        uF = ux * Fx + uy * Fy + uz * Fz
-        sp = 1.0 - 0.5 * wp
-        sm = 1.0 - 0.5 * wm
-        for q in range(19):
-            qb = _OPP[q]
-            cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
-            cF = _C[q, 0] * Fx + _C[q, 1] * Fy + _C[q, 2] * Fz
-            eq = _feq(q, rho, ux, uy, uz)
-            eqb = _feq(qb, rho, ux, uy, uz)
-            fp = 0.5 * (f[q] + f[qb])
-            fm = 0.5 * (f[q] - f[qb])
-            sP = sp * _W[q] * (9.0 * cu * cF - 3.0 * uF)
-            sM = sm * _W[q] * 3.0 * cF
-            F[dst + q * G + x] = f[q] - wp * (fp - 0.5 * (eq + eqb)) - wm * (fm - 0.5 * (eq - eqb)) + sP + sM
 
 
 @numba.njit(parallel=True, cache=True)
-def mark(F, base, G, shape, cells, flag, mass, phi, eps, lonely, new, conv):
-    """Mark interface cells to convert. Reads F copy `base`, mass, flag. Writes flag of the
+def mark(rho_in, shape, cells, flag, mass, phi, eps, lonely, new, conv):
+    """Mark interface cells to convert. Reads rho_in (the density each listed cell streamed in
+    this step: interface_exchange), mass, flag. Writes flag of the
     listed cells: filled (m > (1 + eps) rho) -> TO_FLUID; emptied (m < -eps rho) -> TO_GAS.
     An interface cell with no gas neighbour fills whatever its mass (else a half-full cell
     enclosed by liquid never fills: net flux zero at rest; its deficit goes to the neighbours,
@@ -202,22 +232,17 @@ def mark(F, base, G, shape, cells, flag, mass, phi, eps, lonely, new, conv):
         x = cells[t]
         if t + AHEAD < n:
             xa = cells[t + AHEAD]
-            prefetch_cell(F, base, G, xa)
+            prefetch_read(rho_in, xa)
             prefetch_read(mass, xa)
             prefetch_write(phi, xa)
-        rho = cell_density(F, base, G, x)
+        rho = rho_in[x]
         m = mass[x]
-        has_gas = False
-        has_fluid = False
-        has_interface = False
+        seen = 0  # bit f set: a neighbour with flag f (no branch per neighbour: their flags are random)
         for q in range(1, 19):
-            fy = flag[x - _off(q, sx, sy, sz)]
-            if fy == GAS:
-                has_gas = True
-            elif fy == FLUID:
-                has_fluid = True
-            elif fy == INTERFACE:
-                has_interface = True
+            seen |= 1 << flag[x - _off(q, sx, sy, sz)]
+        has_gas = (seen >> GAS) & 1 != 0
+        has_fluid = (seen >> FLUID) & 1 != 0
+        has_interface = (seen >> INTERFACE) & 1 != 0
         v = INTERFACE
         if m > (1.0 + eps) * rho or not has_gas:
             v = TO_FLUID
