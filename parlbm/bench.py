@@ -68,7 +68,7 @@ def scene_dict(case: str, n: int, precision: str) -> dict:
     return d
 
 
-def _dambreak3d_scene(n: int, precision: str, full: bool = False):
+def _dambreak3d_scene(n: int, precision: str, full: bool = False, viscosity: float = 0.5):
     """A 3-D dam break in a closed tank (walls on every face): n x n/4 x n/2 cells, water
     column of a quarter of the length, full width and 3/4 of the height. `full`: the same
     tank filled with water (a fluid-only run: the fluid kernel on the dam break's tank)."""
@@ -80,7 +80,7 @@ def _dambreak3d_scene(n: int, precision: str, full: bool = False):
          "domain": {"size": [n * dx, n / 4 * dx, n / 2 * dx], "dx": dx, "periodic": [False, False, False],
                     "gravity": [0.0, 0.0, -9.81]},
          "time": {"end": 10.0},
-         "fluid": {"density": 1000.0, "rheology": "newtonian", "viscosity": 0.5, "collision": "trt",
+         "fluid": {"density": 1000.0, "rheology": "newtonian", "viscosity": viscosity, "collision": "trt",
                    "fill": [{"shape": "box", "min": [0, 0, 0], "max": top}]},
          "output": {"every": 10.0, "fields": ["velocity"]},
          "numerics": {"precision": precision}}
@@ -100,7 +100,8 @@ def _dambreak_scene(n: int, precision: str):
 
 def time_case(case: str, n: int, precision: str, steps: int, comm=None) -> dict:
     """MLUPS of Run.run(steps) after a warm-up, counting active (fluid and interface) cells,
-    averaged over the measured steps. Collective."""
+    averaged over the measured steps; for dambreak3d_run over the whole dam break (3000 n / 128
+    steps, `steps` unused). Collective."""
     from mpi4py import MPI
 
     from parlbm.runner import Run
@@ -111,17 +112,39 @@ def time_case(case: str, n: int, precision: str, steps: int, comm=None) -> dict:
         scene = _dambreak_scene(n, precision)
     elif case in ("dambreak3d", "tank3d"):
         scene = _dambreak3d_scene(n, precision, full=case == "tank3d")
+    elif case == "dambreak3d_run":
+        # Below n = 128 the same viscosity gives tau - 1/2 ~ n and the impact blows up (n = 24,
+        # 48: tau = 0.5011, 0.5023); keep n = 128's tau (0.506) there.
+        scene = _dambreak3d_scene(n, precision, viscosity=0.5 * max(1.0, 128 / n))
     else:
         scene = scene_from_dict(scene_dict(case, n, precision))
     run = Run(scene, comm, None, progress=False)
-    run.run(200 if case.startswith("dambreak") else 3)  # dam break: let the surge develop first
-    comm.Barrier()
-    active0 = comm.allreduce(run._active_cells())
-    t = time.perf_counter()
-    run.run(steps)
-    comm.Barrier()
-    el = time.perf_counter() - t
-    run.active_cells = (active0 + comm.allreduce(run._active_cells())) / 2
+    if case == "dambreak3d_run":
+        # The whole dam break: the column's collapse, the surge along the floor, its impact on
+        # the far wall and the splash (3000 steps at n = 128), after 5 steps of warm-up.
+        run.run(5)
+        total = 3000 * n // 128
+        chunk = max(total // 30, 1)
+        comm.Barrier()
+        updates = 0.0
+        t = time.perf_counter()
+        for _ in range(total // chunk):
+            a0 = comm.allreduce(run._active_cells())
+            run.run(chunk)
+            updates += 0.5 * (a0 + comm.allreduce(run._active_cells())) * chunk  # trapezoid per chunk
+        comm.Barrier()
+        el = time.perf_counter() - t
+        steps = total // chunk * chunk
+        run.active_cells = updates / steps
+    else:
+        run.run(200 if case.startswith("dambreak") else 3)  # dam break: let the surge develop first
+        comm.Barrier()
+        active0 = comm.allreduce(run._active_cells())
+        t = time.perf_counter()
+        run.run(steps)
+        comm.Barrier()
+        el = time.perf_counter() - t
+        run.active_cells = (active0 + comm.allreduce(run._active_cells())) / 2
     G = int(np.prod(run.fluid.shape))
     return {"case": case, "n": n, "precision": precision, "ranks": comm.Get_size(),
             "threads": numba.get_num_threads(), "steps": steps, "seconds": el,
@@ -189,8 +212,9 @@ def main_bench(args) -> int:
     for size in (n, 2 * n):
         plan.append(("tank3d", "float64", 1, cores, size))
         plan.append(("dambreak3d", "float64", 1, cores, size))
+    plan.append(("dambreak3d_run", "float64", 1, cores, n))
     plan.append(("dambreak3d", "float64", 2, 1, n))
-    print(f"  {'case':10s} {'size':>4s} {'prec':7s} {'ranks':>5s} {'thr':>3s} {'MLUPS':>7s} {'roofline':>8s} "
+    print(f"  {'case':14s} {'size':>4s} {'prec':7s} {'ranks':>5s} {'thr':>3s} {'MLUPS':>7s} {'roofline':>8s} "
           f"{'ms/step':>8s} {'B/cell':>7s}")
     for case, prec, ranks, th, size in plan:
         if only and case not in only:
@@ -205,7 +229,7 @@ def main_bench(args) -> int:
         r["roofline_mlups"] = bw_all * 1e9 / (2 * Q * itemsize) / 1e6
         r["roofline_fraction"] = r["mlups"] / r["roofline_mlups"]
         res["cases"].append(r)
-        print(f"  {case:10s} {size:4d} {prec:7s} {ranks:5d} {r['threads']:3d} {r['mlups']:7.1f} "
+        print(f"  {case:14s} {size:4d} {prec:7s} {ranks:5d} {r['threads']:3d} {r['mlups']:7.1f} "
               f"{r['roofline_fraction']:8.0%} {1e3 * r['seconds_per_step']:8.2f} {r['bytes_per_cell']:7.0f}", flush=True)
     by = {(c["case"], c["precision"], c["ranks"], c["threads"]): c for c in res["cases"] if c["n"] == n}
     big = {c["case"]: c for c in res["cases"] if c["n"] == 2 * n}
@@ -228,6 +252,10 @@ def main_bench(args) -> int:
     if kd3 in by and kt3 in by:
         # the same against the fluid kernel on the same tank (walls and all), filled
         summary["freesurface3d_cost_per_cell_same_tank"] = by[kt3]["mlups"] / by[kd3]["mlups"]
+    kr3 = ("dambreak3d_run", "float64", 1, cores)
+    if kr3 in by and kt3 in by:
+        # over the whole dam break, splash included, not steps 200-240 only
+        summary["freesurface3d_run_cost_per_cell_same_tank"] = by[kt3]["mlups"] / by[kr3]["mlups"]
     if "tank3d" in big and "dambreak3d" in big:
         summary["freesurface3d_cost_per_cell_same_tank_2n"] = big["tank3d"]["mlups"] / big["dambreak3d"]["mlups"]
     res["summary"] = summary

@@ -307,35 +307,35 @@ def build_band(shape, conv, ghosts, flag, mark_buf, band):
     return nb
 
 
-@numba.njit(cache=True)
+@numba.njit(parallel=True, cache=True)
 def close_after_filling(shape, band, flag, out):
     """Band cells: GAS next to a TO_FLUID cell -> NEW_IF; TO_GAS next to a TO_FLUID cell ->
     INTERFACE (the filling wins). Reads flag; writes out, then copies it into flag (band)."""
     nx, ny = shape[0], shape[1]
     sx, sy, sz = 1, nx, nx * ny
-    for t in range(band.shape[0]):
+    for t in numba.prange(band.shape[0]):
         x = band[t]
         f = flag[x]
         out[x] = f
         if (f == GAS or f == TO_GAS) and _has_neighbour(flag, x, TO_FLUID, sx, sy, sz):
             out[x] = NEW_IF if f == GAS else INTERFACE
-    for t in range(band.shape[0]):
+    for t in numba.prange(band.shape[0]):
         flag[band[t]] = out[band[t]]
 
 
-@numba.njit(cache=True)
+@numba.njit(parallel=True, cache=True)
 def close_after_emptying(shape, band, flag, out):
     """Band cells: FLUID next to a TO_GAS cell -> IF_FROM_FLUID. Reads flag; writes out, then
     copies it into flag (band)."""
     nx, ny = shape[0], shape[1]
     sx, sy, sz = 1, nx, nx * ny
-    for t in range(band.shape[0]):
+    for t in numba.prange(band.shape[0]):
         x = band[t]
         f = flag[x]
         out[x] = f
         if f == FLUID and _has_neighbour(flag, x, TO_GAS, sx, sy, sz):
             out[x] = IF_FROM_FLUID
-    for t in range(band.shape[0]):
+    for t in numba.prange(band.shape[0]):
         flag[band[t]] = out[band[t]]
 
 
@@ -386,7 +386,7 @@ def _is_ghost(y, nx, ny, nz):
     return i == 0 or i == nx - 1 or j == 0 or j == ny - 1 or k == 0 or k == nz - 1
 
 
-@numba.njit(cache=True)
+@numba.njit(parallel=True, cache=True)
 def init_new_interface(F, base, G, shape, band, flag, mom):
     """Populations of NEW_IF band cells = f_eq(mean rho, mean u) of their neighbours that
     hold liquid (fluid, interface, filling). Reads F copy `base` of interior cells and, for
@@ -394,7 +394,7 @@ def init_new_interface(F, base, G, shape, band, flag, mom):
     Writes F copy `base` of the NEW_IF cells."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     sx, sy, sz = 1, nx, nx * ny
-    for t in range(band.shape[0]):
+    for t in numba.prange(band.shape[0]):
         x = band[t]
         if flag[x] != NEW_IF:
             continue
@@ -424,7 +424,7 @@ def init_new_interface(F, base, G, shape, band, flag, mom):
             F[base + q * G + x] = _feq(q, rho, ux, uy, uz)
 
 
-@numba.njit(cache=True)
+@numba.njit(parallel=True, cache=True)
 def excess_shares(F, base, G, shape, band, flag, mass, share):
     """Excess mass share of each converted band cell: (m - rho) for TO_FLUID, m for TO_GAS,
     divided by the number of receiving neighbours (interface after the conversion).
@@ -435,7 +435,7 @@ def excess_shares(F, base, G, shape, band, flag, mass, share):
     reverted cells, flag of reverted cells."""
     nx, ny = shape[0], shape[1]
     sx, sy, sz = 1, nx, nx * ny
-    for t in range(band.shape[0]):
+    for t in numba.prange(band.shape[0]):
         x = band[t]
         f = flag[x]
         share[x] = 0.0
@@ -470,7 +470,7 @@ def excess_shares(F, base, G, shape, band, flag, mass, share):
                 share[x] = mass[x] / n
 
 
-@numba.njit(cache=True)
+@numba.njit(parallel=True, cache=True)
 def gather_and_finalise(F, base, G, shape, band, flag, mass, share, flag_out, phi):
     """New flags and masses of the band cells: receivers add the shares of converted
     neighbours (direction order: deterministic); TO_FLUID -> FLUID (m = rho), TO_GAS -> GAS
@@ -479,7 +479,7 @@ def gather_and_finalise(F, base, G, shape, band, flag, mass, share, flag_out, ph
     Reads F, flag, mass, share (ghosts complete). Writes flag (via flag_out), mass, phi."""
     nx, ny = shape[0], shape[1]
     sx, sy, sz = 1, nx, nx * ny
-    for t in range(band.shape[0]):
+    for t in numba.prange(band.shape[0]):
         x = band[t]
         f = flag[x]
         if f == GAS or f == SOLID or f == 4:
@@ -519,7 +519,7 @@ def gather_and_finalise(F, base, G, shape, band, flag, mass, share, flag_out, ph
         flag_out[x] = INTERFACE
         mass[x] = m
         phi[x] = m / rho
-    for t in range(band.shape[0]):
+    for t in numba.prange(band.shape[0]):
         flag[band[t]] = flag_out[band[t]]
 
 
