@@ -25,6 +25,7 @@ import numpy as np
 
 from parlbm.kernels.boundary import (cell_density, cell_moments, gas_link, gas_link_density, prefetch_cell,
                                      surface_plane)
+from parlbm.kernels.codegen import _dot
 from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
 from parlbm.rheology import P_MAGIC, P_TAU0
@@ -119,15 +120,9 @@ interface_exchange.__doc__ = """Mass exchange and gas reconstruction of the inte
 
 
 def _lin(q: int, v: tuple) -> str:
-    """c_q . (v0, v1, v2) with the zero terms left out (the same bits as the full sum: adding
-    a zero product and multiplying by +-1 are exact)."""
-    terms = [(int(c), x) for c, x in zip(C[q], v) if c != 0]
-    if not terms:
-        return "0.0"
-    out = ("-" if terms[0][0] < 0 else "") + terms[0][1]
-    for c, x in terms[1:]:
-        out += (" + " if c > 0 else " - ") + x
-    return "(" + out + ")"
+    """c_q . v as source text with the zero terms left out (codegen._dot; "0.0" for q = 0):
+    the same bits as the full sum (adding a zero product and multiplying by +-1 are exact)."""
+    return _dot(q, v) if q else "0.0"
 
 
 def _interface_collide_source():
