@@ -231,33 +231,25 @@ def main_bench(args) -> int:
         res["cases"].append(r)
         print(f"  {case:14s} {size:4d} {prec:7s} {ranks:5d} {r['threads']:3d} {r['mlups']:7.1f} "
               f"{r['roofline_fraction']:8.0%} {1e3 * r['seconds_per_step']:8.2f} {r['bytes_per_cell']:7.0f}", flush=True)
-    by = {(c["case"], c["precision"], c["ranks"], c["threads"]): c for c in res["cases"] if c["n"] == n}
-    big = {c["case"]: c for c in res["cases"] if c["n"] == 2 * n}
-    summary = {}
-    k1, k2 = ("periodic", "float64", 1, cores), ("periodic", "float64", 2, 1)
-    if k1 in by and k2 in by:
-        summary["ranks2_vs_threads2"] = by[k2]["mlups"] / by[k1]["mlups"]
-    ks = ("solid90", "float64", 1, cores)
-    kw = ("periodic", "float64", 1, cores)
-    if ks in by and kw in by:
-        summary["solid90_speedup_per_step"] = by[kw]["seconds_per_step"] / by[ks]["seconds_per_step"]
-    kd = ("dambreak", "float64", 1, cores)
-    if kd in by and kw in by:
+    # summary ratios: (name, numerator case, denominator case, field), fp64 cases keyed by
+    # (case, size, ranks, threads); 1 rank x all cores at size n unless noted
+    def key(case, size=n, ranks=1, threads=cores):
+        return case, size, ranks, threads
+
+    ratios = [
+        ("ranks2_vs_threads2", key("periodic", ranks=2, threads=1), key("periodic"), "mlups"),
+        ("solid90_speedup_per_step", key("periodic"), key("solid90"), "seconds_per_step"),
         # cost per active cell of a free-surface step relative to the fluid-only kernel
-        summary["freesurface_cost_per_cell"] = by[kw]["mlups"] / by[kd]["mlups"]
-    kd3 = ("dambreak3d", "float64", 1, cores)
-    if kd3 in by and kw in by:
-        summary["freesurface3d_cost_per_cell"] = by[kw]["mlups"] / by[kd3]["mlups"]
-    kt3 = ("tank3d", "float64", 1, cores)
-    if kd3 in by and kt3 in by:
+        ("freesurface_cost_per_cell", key("periodic"), key("dambreak"), "mlups"),
+        ("freesurface3d_cost_per_cell", key("periodic"), key("dambreak3d"), "mlups"),
         # the same against the fluid kernel on the same tank (walls and all), filled
-        summary["freesurface3d_cost_per_cell_same_tank"] = by[kt3]["mlups"] / by[kd3]["mlups"]
-    kr3 = ("dambreak3d_run", "float64", 1, cores)
-    if kr3 in by and kt3 in by:
+        ("freesurface3d_cost_per_cell_same_tank", key("tank3d"), key("dambreak3d"), "mlups"),
         # over the whole dam break, splash included, not steps 200-240 only
-        summary["freesurface3d_run_cost_per_cell_same_tank"] = by[kt3]["mlups"] / by[kr3]["mlups"]
-    if "tank3d" in big and "dambreak3d" in big:
-        summary["freesurface3d_cost_per_cell_same_tank_2n"] = big["tank3d"]["mlups"] / big["dambreak3d"]["mlups"]
+        ("freesurface3d_run_cost_per_cell_same_tank", key("tank3d"), key("dambreak3d_run"), "mlups"),
+        ("freesurface3d_cost_per_cell_same_tank_2n", key("tank3d", 2 * n), key("dambreak3d", 2 * n), "mlups"),
+    ]
+    by = {(c["case"], c["n"], c["ranks"], c["threads"]): c for c in res["cases"] if c["precision"] == "float64"}
+    summary = {name: by[num][field] / by[den][field] for name, num, den, field in ratios if num in by and den in by}
     res["summary"] = summary
     for k, v in summary.items():
         print(f"  {k}: {v:.2f}")

@@ -163,9 +163,7 @@ class Links:
             mirrored = MIRROR[self.q[special], axis]
             self.qs[special] = np.where(self.kind[special] == kb.FREE_SLIP, mirrored, self.q[special])
         self.code = self.q + 32 * self.kind + 256 * self.bid  # packed for fill_links
-        ncell = self.cell_start.size - 1
-        self.all_cells = np.arange(max(ncell, 0), dtype=np.int64)
-        self.cells = self.all_cells  # the link cells fill() visits (a free surface sets it)
+        self.cells = np.arange(self.cell_start.size - 1, dtype=np.int64)  # those fill() visits (a free surface sets it)
         self.table = table
         # Links through which mass can cross the domain boundary.
         face = (self.bid >= 1) & (self.bid <= 6)

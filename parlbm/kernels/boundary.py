@@ -27,6 +27,16 @@ _OPP = OPPOSITE.copy()
 _W = W.copy()
 
 
+def sum_lines(indent: str, rho: str = "rho") -> list[str]:
+    """Source lines: the density `rho` and the momentum jx, jy, jz of the locals f0..f18,
+    summed in q order (adding 0 * f and multiplying by +-1 are exact: the bits of a loop over
+    q). Shared by the unrolled kernels here and in kernels.freesurface."""
+    out = [f"{indent}{rho} = " + " + ".join(f"f{q}" for q in range(19))]
+    out += [f"{indent}j" + "xyz"[a] + " = 0.0 " + " ".join(("+ " if c > 0 else "- ") + f"f{q}"
+                                                     for q, c in enumerate(C[:, a]) if c != 0) for a in range(3)]
+    return out
+
+
 def _unrolled_sources():
     """Source of cell_moments and cell_density, unrolled over q. The sums are those of a
     loop over q in order (adding 0 * f and multiplying by +-1 are exact: the same bits);
@@ -34,9 +44,7 @@ def _unrolled_sources():
     chain of 19 additions behind loop and index arithmetic (4-5x faster where cells are
     scattered)."""
     loads = [f"    f{q} = F[base + {q} * G + x]" for q in range(19)]
-    rho = "    rho = " + " + ".join(f"f{q}" for q in range(19))
-    mom = ["    j" + "xyz"[a] + " = 0.0 " + " ".join(("+ " if c > 0 else "- ") + f"f{q}"
-                                             for q, c in enumerate(C[:, a]) if c != 0) for a in range(3)]
+    rho, *mom = sum_lines("    ")
     moments = "\n".join(["def cell_moments(F, base, G, x):", *loads, rho, *mom, "    return rho, jx, jy, jz"])
     density = "\n".join(["def cell_density(F, base, G, x):", *loads, rho, "    return rho"])
     prefetch = "\n".join(["def prefetch_cell(F, base, G, x):",

@@ -76,8 +76,8 @@ def next_run_prefetch_lines(shape, src: int, dst: int) -> list[str]:
     cache line the next run reads (19 pull streams of copy `src`) and writes (19 streams of
     copy `dst`), unless it starts within 8 cells of this run's end (the hardware prefetcher
     then already streams it: fluid boxes). Measured on the 2-core VM, 3-D dam break 256 x 64 x
-    128 at step 200 (runs of 65 cells, 190 cells apart): stream-collide 20-25 -> 15-19 ns per
-    cell; from the cache (the 128 tank) it changes nothing."""
+    128 at step 200 (runs of 65 cells, 190 cells apart): stream-collide 26.8 -> 20.0 ns per
+    cell; from the cache (the 128 tank) 5-10% slower, hence wants_prefetch."""
     G = int(np.prod(shape))
     sx, sy, sz = cell_strides(shape)
     out = ["        if r + 1 < chunk[c + 1]:",

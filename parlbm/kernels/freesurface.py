@@ -24,7 +24,7 @@ import numba
 import numpy as np
 
 from parlbm.kernels.boundary import (cell_density, cell_moments, gas_link, gas_link_density, prefetch_cell,
-                                     surface_plane)
+                                     sum_lines, surface_plane)
 from parlbm.kernels.codegen import _dot
 from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
@@ -51,6 +51,11 @@ def _feq(q, rho, ux, uy, uz):
     return _W[q] * rho * (1.0 + 3.0 * cu + 4.5 * cu * cu - 1.5 * (ux * ux + uy * uy + uz * uz))
 
 
+def _off_src(q: int) -> str:
+    """Source text of the flat offset of c_q (strides sx, sy, sz)."""
+    return f"({int(C[q, 0])} * sx + {int(C[q, 1])} * sy + {int(C[q, 2])} * sz)"
+
+
 def _interface_exchange_source():
     """Source of interface_exchange, unrolled over q: the cell's 19 populations are loaded
     once into scalars (a loop would load them again after every gas-slot store, which the
@@ -66,13 +71,9 @@ def _interface_exchange_source():
              "            prefetch_cell(F, src, G, xa)",
              "            prefetch_read(phi, xa)",
              "            prefetch_write(mass, xa)"]
-    lines += [f"            prefetch_read(F, src + {q} * G + xa - ({int(C[q, 0])} * sx + {int(C[q, 1])} * sy"
-              f" + {int(C[q, 2])} * sz))" for q in range(1, 19)]
+    lines += [f"            prefetch_read(F, src + {q} * G + xa - {_off_src(q)})" for q in range(1, 19)]
     lines += [f"        f{q} = F[src + {q} * G + x]" for q in range(19)]
-    lines.append("        r0 = " + " + ".join(f"f{q}" for q in range(19)))
-    for a, n in enumerate("xyz"):
-        lines.append(f"        j{n} = 0.0 " + " ".join(("+ " if c > 0 else "- ") + f"f{q}"
-                                                     for q, c in enumerate(C[:, a]) if c != 0))
+    lines += sum_lines("        ", "r0")
     lines += ["        vx = (jx - 0.5 * r0 * gx) / r0",
               "        vy = (jy - 0.5 * r0 * gy) / r0",
               "        vz = (jz - 0.5 * r0 * gz) / r0",
@@ -83,7 +84,7 @@ def _interface_exchange_source():
               "        rs = f0"]  # the density the cell streams in: its pulled populations summed in q order
     for q in range(1, 19):
         qb = int(OPPOSITE[q])
-        lines += [f"        y = x - ({int(C[q, 0])} * sx + {int(C[q, 1])} * sy + {int(C[q, 2])} * sz)",
+        lines += [f"        y = x - {_off_src(q)}",
                   "        fy = flag[y]",
                   "        if fy == GAS:",
                   f"            v = gas_link({q}, gas_link_density({q}, rho_gas, k, nx, ny, nz, d), vx, vy, vz, usq, f{qb})",
@@ -136,15 +137,11 @@ def _interface_collide_source():
          "        x = cells[t]",
          "        if t + AHEAD < n:",
          "            xa = cells[t + AHEAD]"]
-    off = {q: f"({int(C[q, 0])} * sx + {int(C[q, 1])} * sy + {int(C[q, 2])} * sz)" for q in range(19)}
-    L += [f"            prefetch_read(F, src + {q} * G + xa - {off[q]})" for q in range(19)]
-    L += [f"        f{q} = F[src + {q} * G + x - {off[q]}]" for q in range(19)]
+    L += [f"            prefetch_read(F, src + {q} * G + xa - {_off_src(q)})" for q in range(19)]
+    L += [f"        f{q} = F[src + {q} * G + x - {_off_src(q)}]" for q in range(19)]
     L.append("        nfluid = 0")  # counted without a branch per neighbour (their flags are random)
-    L += [f"        nfluid += flag[x - {off[q]}] == FLUID" for q in range(1, 19)]
-    L.append("        rho = " + " + ".join(f"f{q}" for q in range(19)))
-    for a, m in enumerate(("mx", "my", "mz")):
-        terms = [(int(C[q, a]), f"f{q}") for q in range(19) if C[q, a] != 0]
-        L.append(f"        {m} = 0.0 " + " ".join(("+ " if c > 0 else "- ") + f for c, f in terms))
+    L += [f"        nfluid += flag[x - {_off_src(q)}] == FLUID" for q in range(1, 19)]
+    L += sum_lines("        ")
     L += [
         "        # Interface cells with no fluid neighbour (droplets, film tips) cannot move their mass",
         "        # by themselves; under gravity alone their velocity would grow without bound, so they",
@@ -172,9 +169,9 @@ def _interface_collide_source():
         "            clipped[t] = 0",
         "            wp = 1.0 / tl",
         "            wm = 1.0 / (0.5 + rparams[P_MAGIC] / (tl - 0.5)) if trt else wp",
-        "        ux = (mx + 0.5 * Fx) / rho",
-        "        uy = (my + 0.5 * Fy) / rho",
-        "        uz = (mz + 0.5 * Fz) / rho",
+        "        ux = (jx + 0.5 * Fx) / rho",
+        "        uy = (jy + 0.5 * Fy) / rho",
+        "        uz = (jz + 0.5 * Fz) / rho",
         "        uF = ux * Fx + uy * Fy + uz * Fz",
         "        sp = 1.0 - 0.5 * wp",
         "        sm = 1.0 - 0.5 * wm",

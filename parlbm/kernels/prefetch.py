@@ -3,7 +3,8 @@
 prefetch_read(a, i) / prefetch_write(a, i) ask the CPU to bring the cache line holding a[i]
 into all cache levels, for a later load or store. They never fault (an index outside the
 array is harmless) and do nothing to the results. Used by the generated stream-collide
-kernels, see codegen.next_run_prefetch_lines.
+kernels (codegen.next_run_prefetch_lines) and by the kernels over scattered cells (the
+interface, the wall links), for a cell a few ahead in their lists.
 """
 from llvmlite import ir
 from numba import types
