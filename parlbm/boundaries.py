@@ -202,11 +202,13 @@ class Links:
         return kb.open_link_flux(F, base, G, self.sx, self.sy, self.sz, self.x, self.q, self.open,
                                  flag.ravel(order="K"))
 
-    def forces(self, F, base, G, out):
+    def forces(self, F, base, G, flag, out):
         """Momentum-exchange force per boundary id (faces and obstacles; lattice units) into
-        out (nbid, 3). Local."""
+        out (nbid, 3); with a free surface attached, relative to the gas pressure (see
+        kernels.boundary.link_forces). Local."""
+        fs, rho_gas = self.fs_args[0], self.fs_args[3]
         kb.link_forces(F, base, G, self.sx, self.sy, self.sz, self.x, self.q, self.bid, 1,
-                       out.shape[0], out)
+                       out.shape[0], flag.ravel(order="K"), fs, rho_gas, out)
 
 
 def fill_fraction(scene, units, sub, samples: int = 4):

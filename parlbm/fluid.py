@@ -123,7 +123,7 @@ class Fluid:
 
     def obstacle_forces(self):
         """Momentum-exchange force on each boundary id (lattice units), this rank's part. Local."""
-        self.links.forces(self.F, self.parity * Q * self.G, self.G, self.forces)
+        self.links.forces(self.F, self.parity * Q * self.G, self.G, self.flag, self.forces)
         return self.forces
 
     def moments(self):

@@ -31,3 +31,22 @@ def with_(d, **sections):
     for k, v in sections.items():
         d[k] = v
     return d
+
+
+def buoyancy_tank():
+    """A closed 24 mm box of water 12 mm deep; a 12 mm cube hangs in it from 6 to 18 mm, half
+    immersed (solid cells: the cube's faces sit on cell faces, so its submerged volume is
+    exact). The water the cube displaces was never there: the fill leaves its cells out."""
+    return {"name": "buoyancy",
+            "domain": {"size": [0.024, 0.024, 0.024], "dx": 0.001, "periodic": [False, False, False],
+                       "gravity": [0, 0, -9.81]},
+            "time": {"end": 1.0, "dt": 1e-4},
+            "fluid": {"density": 1000.0, "rheology": "newtonian", "viscosity": 3.0, "collision": "trt",
+                      "fill": [{"shape": "box", "min": [0, 0, 0], "max": [0.024, 0.024, 0.012]}]},
+            "obstacle": [{"name": "block", "shape": "box", "min": [0.006, 0.006, 0.006],
+                          "max": [0.018, 0.018, 0.018]}],
+            "output": {"every": 1.0, "fields": ["fill"]}}
+
+
+BUOYANCY_N = 1000.0 * 9.81 * 0.006 * 0.012**2  # rho g V_submerged (Archimedes), N
+

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
+from fluidcases import BUOYANCY_N, buoyancy_tank
 from mpirun import REPO, run_cli
 from parlbm.freesurface import RHO_GAS
 from parlbm.runner import Run
@@ -181,3 +182,25 @@ def test_3d_dam_break_runs_through_the_impact():
         umax = max(umax, float(np.abs(run.fluid.moments()[1]).max()))
     assert umax < 0.3
     assert abs(run.liquid_mass() / m0 - 1) < 1e-12
+
+
+def test_obstacle_crossing_the_surface_feels_its_buoyancy():
+    """series.csv's obstacle force in a free-surface run is the flow's, relative to the gas
+    pressure: a cube half immersed in water at rest feels rho g V_submerged upwards within 1%
+    (measured 0.09% after 1000 steps; the absolute lattice pressure on its wet faces alone
+    gave 599 times that), nothing sideways. The gas cells' populations carry no force: filled
+    with anything, the force keeps its bits."""
+    run = Run(scene_from_dict(buoyancy_tank()), MPI.COMM_SELF, None, progress=False)
+    assert run.fs is not None
+    run.run(1000)
+    row = run.diagnostics()
+    assert abs(row["obstacle.block.force_z"] / BUOYANCY_N - 1) < 0.01, row["obstacle.block.force_z"]
+    assert abs(row["obstacle.block.force_x"]) < 1e-9 * BUOYANCY_N
+    assert abs(row["obstacle.block.force_y"]) < 1e-9 * BUOYANCY_N
+    fl = run.fluid
+    before = fl.obstacle_forces().copy()
+    gas = np.flatnonzero(fl.flag.ravel(order="F") == 0)
+    assert gas.size > 1000
+    for q in range(19):
+        fl.F[fl.parity * 19 * fl.G + q * fl.G + gas] = 7.5
+    assert np.array_equal(fl.obstacle_forces(), before)

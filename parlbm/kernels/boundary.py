@@ -177,9 +177,10 @@ def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, lin
             continue
         interface = fs and fx == 2
         dm = 0.0
-        if interface:
-            vx, vy, vz, usq = own_velocity(F, base, G, x0, gx, gy, gz)
-            k, nx, ny, nz, d = surface_plane(flag, phi, x0, sx, sy, sz, gx, gy, gz)
+        # The velocity and surface plane of an interface cell, for a gas-sourced free-slip
+        # link only: computed at its first such link (none in a box with no-slip walls).
+        plane = False
+        vx = vy = vz = usq = k = nx = ny = nz = d = 0.0
         for l in range(cell_start[c], cell_start[c + 1]):
             x = link_x[l]
             code = link_code[l]
@@ -202,6 +203,10 @@ def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, lin
                         F[base + q * G + y] = val
                         continue
                 elif interface and kind == FREE_SLIP and s >= 0 and flag[s] == 0:
+                    if not plane:
+                        vx, vy, vz, usq = own_velocity(F, base, G, x0, gx, gy, gz)
+                        k, nx, ny, nz, d = surface_plane(flag, phi, x0, sx, sy, sz, gx, gy, gz)
+                        plane = True
                     F[base + q * G + y] = gas_link(q, gas_link_density(q, rho_gas, k, nx, ny, nz, d), vx, vy, vz,
                                                    usq, fstar)
                     continue
@@ -219,12 +224,19 @@ def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, lin
 
 
 @numba.njit(cache=True)
-def link_forces(F, base, G, sx, sy, sz, link_x, link_q, link_bid, first, nbid, out):
+def link_forces(F, base, G, sx, sy, sz, link_x, link_q, link_bid, first, nbid, flag, fs, rho_gas, out):
     """Momentum exchange on links with boundary id >= first: out[b] += (f*_qb(x) + f_q(y)) c_qb.
 
-    Reads F copy at `base` after fill_links. Writes out (nbid, 3), zeroed first. The force is
-    the one the fluid exerts on the solid (lattice units). Serial, in link order: the sum is
-    deterministic on one rank.
+    Reads F copy at `base` after fill_links, flag (flat). Writes out (nbid, 3), zeroed first.
+    The force is the one the fluid exerts on the solid (lattice units). Serial, in link order:
+    the sum is deterministic on one rank.
+
+    Free surface (fs true): the force relative to the gas pressure (rho_gas), the one the flow
+    exerts: each link of a liquid cell gives (f*_qb(x) + f_q(y) - 2 w_q rho_gas) c_qb, one of a
+    gas cell nothing. A gas cell's populations are not the gas's (zero, or what the cell held
+    when it emptied) and nobody fills its solid slots, so they must not be read; and with the
+    lattice's absolute pressure a wet face would carry rho c_s^2 against nothing on the dry
+    faces (a cube half immersed in water at rest felt 599 times its buoyancy).
     """
     out[:] = 0.0
     for l in range(link_x.shape[0]):
@@ -233,9 +245,13 @@ def link_forces(F, base, G, sx, sy, sz, link_x, link_q, link_bid, first, nbid, o
             continue
         x = link_x[l]
         q = link_q[l]
+        if fs and flag[x] == 0:
+            continue
         qb = _OPP[q]
         y = x - (_C[q, 0] * sx + _C[q, 1] * sy + _C[q, 2] * sz)
         m = F[base + qb * G + x] + F[base + q * G + y]
+        if fs:
+            m -= 2.0 * _W[q] * rho_gas
         out[b, 0] += m * _C[qb, 0]
         out[b, 1] += m * _C[qb, 1]
         out[b, 2] += m * _C[qb, 2]

@@ -1,0 +1,28 @@
+"""Obstacle forces of a free-surface run on 2+ ranks: the same as on one rank.
+
+Run: mpiexec -n 3 python -m pytest --with-mpi tests/mpi/test_freesurface_forces_mpi.py
+"""
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from parlbm.runner import Run
+from parlbm.scene import scene_from_dict
+from fluidcases import BUOYANCY_N, buoyancy_tank
+
+pytestmark = [pytest.mark.mpi(min_size=2), pytest.mark.timeout(300)]
+
+
+def test_buoyancy_on_any_rank_count():
+    """The half-immersed cube of fluidcases.buoyancy_tank on all ranks (slabs cut it; the ranks' link
+    sums are added) and on each rank alone: the same force to 1e-12 relative (the sum over
+    ranks differs from one rank's in order only), within 1% of rho g V_submerged."""
+    world = MPI.COMM_WORLD
+    rows = []
+    for comm in (world, MPI.COMM_SELF):
+        run = Run(scene_from_dict(buoyancy_tank()), comm, None, progress=False)
+        run.run(300)
+        rows.append(run.diagnostics())
+    par, one = (np.array([r[f"obstacle.block.force_{a}"] for a in "xyz"]) for r in rows)
+    assert np.abs(par - one).max() < 1e-12 * BUOYANCY_N, (par, one)
+    assert abs(par[2] / BUOYANCY_N - 1) < 0.01
