@@ -517,6 +517,9 @@ def main_run(args) -> int:
             print(f"parlbm run {scene.name}: {p.shape[0]}x{p.shape[1]}x{p.shape[2]} cells on {comm.Get_size()} "
                   f"rank(s), grid {list(run.grid.dims)}, dx = {p.dx:g} m, dt = {p.dt:.4g} s, {p.steps} steps, "
                   f"tau = {p.tau:.4f}; output in {out}", flush=True)
+    if scene.parallel.balance is not None and comm.Get_rank() == 0 and not args.quiet:
+        print("warning: parallel.balance is accepted but dynamic load balancing is not implemented yet: "
+              "the slabs keep their initial equal split", file=sys.stderr, flush=True)
     run.run(args.steps)
     stop.uninstall()
     if run.stop_reason is not None:

@@ -175,3 +175,14 @@ def test_inspect_and_plot_on_region_snapshots(region_run, tmp_path):
     out = tmp_path / "slice.png"
     run_cli(["plot", region_run, "--field", "fill", "--slice", "z=0.01", "--out", str(out)])
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_balance_setting_is_not_silently_ignored(tmp_path):
+    """parallel.balance is part of the scene contract, but there is no load balancer yet: a
+    run that asks for one says so on stderr (and one that does not, says nothing)."""
+    scene = os.path.join(REPO, "tests", "scenes", "stable.toml")
+    asked = run_cli(["run", scene, "--out", str(tmp_path / "a"), "--steps", "2",
+                     "--set", "parallel.balance={every=200, threshold=1.2}"])
+    assert "dynamic load balancing is not implemented yet" in asked.stderr
+    plain = run_cli(["run", scene, "--out", str(tmp_path / "b"), "--steps", "2"])
+    assert "balancing" not in plain.stderr
