@@ -141,8 +141,6 @@ class Links:
         q = np.concatenate(qs) if qs else np.zeros(0, np.int64)
         order = np.lexsort((q, x))  # cell order, then direction: deterministic
         self.x, self.q = x[order].astype(np.int64), q[order].astype(np.int64)
-        # links grouped by cell: those of one cell are x[cell_start[c]:cell_start[c + 1]]
-        self.cell_start = np.flatnonzero(np.diff(self.x, prepend=-1, append=-2)).astype(np.int64)
         off = C[self.q, 0] * self.sx + C[self.q, 1] * self.sy + C[self.q, 2] * self.sz
         y = self.x - off
         self.bid = bid.ravel(order="F")[y].astype(np.int64)
@@ -162,8 +160,23 @@ class Links:
             self.src[special] = src
             mirrored = MIRROR[self.q[special], axis]
             self.qs[special] = np.where(self.kind[special] == kb.FREE_SLIP, mirrored, self.q[special])
-        self.code = self.q + 32 * self.kind + 256 * self.bid  # packed for fill_links
-        self.cells = np.arange(self.cell_start.size - 1, dtype=np.int64)  # those fill() visits (a free surface sets it)
+        # fill(): the no-slip links as runs of consecutive link cells per direction (a copy
+        # each, kernels.boundary.fill_no_slip_runs), the other kinds per cell (fill_links).
+        nos = self.kind == kb.NO_SLIP
+        order = np.lexsort((self.x[nos], self.q[nos]))
+        xq, qq = self.x[nos][order], self.q[nos][order]
+        first = np.flatnonzero((np.diff(xq, prepend=-2) != 1) | (np.diff(qq, prepend=-1) != 0))
+        self.ns_q, self.ns_start = qq[first], xq[first]
+        self.ns_len = np.diff(np.append(first, xq.size)).astype(np.int64)
+        self.ns_chunk = run_chunks(self.ns_len)
+        self.off = (C[:, 0] * self.sx + C[:, 1] * self.sy + C[:, 2] * self.sz).astype(np.int64)
+        g = ~nos
+        self.g_x = self.x[g]  # still in (cell, direction) order
+        self.g_code = (self.q + 32 * self.kind + 256 * self.bid)[g]  # packed for fill_links
+        self.g_src, self.g_qs = self.src[g], self.qs[g]
+        # the other links grouped by cell: those of cell c are g_x[g_cell_start[c]:g_cell_start[c + 1]]
+        self.g_cell_start = np.flatnonzero(np.diff(self.g_x, prepend=-1, append=-2)).astype(np.int64)
+        self.cells = np.arange(self.g_cell_start.size - 1, dtype=np.int64)  # those fill_links visits (a free surface sets it)
         self.table = table
         # Links through which mass can cross the domain boundary.
         face = (self.bid >= 1) & (self.bid <= 6)
@@ -179,8 +192,9 @@ class Links:
     def fill(self, F, base, G, flag):
         """Write the solid slots of copy `base` (see kernels.boundary.fill_links); with a free
         surface attached (`attach_free_surface`), also the wall mass of the interface cells. Local."""
-        kb.fill_links(F, base, G, self.sx, self.sy, self.sz, self.cells, self.cell_start, self.x, self.code, self.src,
-                      self.qs, self.table.u, self.table.rho, flag.ravel(order="K"), *self.fs_args)
+        kb.fill_no_slip_runs(F, base, G, self.ns_q, self.ns_start, self.ns_len, self.ns_chunk, self.off)
+        kb.fill_links(F, base, G, self.sx, self.sy, self.sz, self.cells, self.g_cell_start, self.g_x, self.g_code,
+                      self.g_src, self.g_qs, self.table.u, self.table.rho, flag.ravel(order="K"), *self.fs_args)
 
     fs_args = (False, np.zeros(1), np.zeros(1), 1.0, 0.0, 0.0, 0.0)
 
@@ -188,9 +202,10 @@ class Links:
         """From now on `fill` reconstructs gas-sourced free-slip links of interface cells and
         sets wall_dm (flat, per cell) from their wall links; phi (flat) is their fill."""
         self.fs_args = (True, wall_dm, phi, float(rho_gas), *(float(v) for v in g))
-        # The free surface lists the wetted link cells each step (runs_and_interface), by
-        # z-plane: the link cells of plane k are [plane_start[k], plane_start[k + 1]).
-        self.cell_x = self.x[self.cell_start[:-1]]
+        # The free surface lists the wetted cells with links fill_links takes (not no-slip)
+        # each step (runs_and_interface), by z-plane: those of plane k are
+        # [plane_start[k], plane_start[k + 1]).
+        self.cell_x = self.g_x[self.g_cell_start[:-1]]
         self.plane_start = np.searchsorted(self.cell_x, np.arange(self.shape[2] + 1) * self.sz).astype(np.int64)
         self.wet_buf = np.zeros(self.cell_x.size, dtype=np.int64)
 

@@ -145,6 +145,23 @@ def chunk_runs(run_len, nchunks, out):
 
 
 @numba.njit(parallel=True, cache=True)
+def fill_no_slip_runs(F, base, G, run_q, run_start, run_len, chunk, off):
+    """No-slip bounce-back by runs: for run r, the link cells x = run_start[r] + t (t <
+    run_len[r]) all have a no-slip link in direction q = run_q[r], and the solid slot
+    (q, x - c_q) of copy `base` gets f*_qb(x). off[q] is the flat offset of c_q. A wall
+    parallel to x gives runs as long as the block, so this is a plain copy; fill_links does
+    the other kinds. Each slot is written once; threads take chunks of runs [chunk[c],
+    chunk[c + 1]) of about equal link counts. Gas cells get theirs too: nobody pulls them."""
+    for c in numba.prange(chunk.shape[0] - 1):
+        for r in range(chunk[c], chunk[c + 1]):
+            q = run_q[r]
+            dst = base + q * G - off[q] + run_start[r]
+            src = base + _OPP[q] * G + run_start[r]
+            for t in range(run_len[r]):
+                F[dst + t] = F[src + t]
+
+
+@numba.njit(parallel=True, cache=True)
 def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, link_src, link_qs, wall_u, wall_rho,
                flag, fs, wall_dm, phi, rho_gas, gx, gy, gz):
     """Reads F copy at `base` (fluid cells), flag (flat; a free-slip / outflow source that is
