@@ -95,6 +95,8 @@ COVERAGE = {
     "fs.flag64": "a view of fluid.flag",
     "fs.lone": "derived from the flags: FreeSurface.rebuild()",
     "fs.lone_buf": "derived from the flags: FreeSurface.rebuild()",
+    "fs.joined": "derived from the flags: FreeSurface.rebuild()",
+    "fs.joined_buf": "derived from the flags: FreeSurface.rebuild()",
     "fs.ghosts": "derived from the flags: FreeSurface.rebuild()",
     "fs.ghosts_buf": "derived from the flags: FreeSurface.rebuild()",
     "fs.conv_buf": "scratch of one step",

@@ -60,7 +60,8 @@ class FreeSurface:
         self.run_start = np.zeros(nz * ny * (nx // 2 + 1), dtype=np.int64)  # see kf.runs_and_interface
         self.run_len = np.zeros_like(self.run_start)
         self.icells_buf = np.zeros(G, dtype=np.int64)
-        self.lone_buf = np.zeros(G, dtype=np.int64)  # interface cells interface_collide takes
+        self.lone_buf = np.zeros(G, dtype=np.int64)  # interface cells interface_exchange_collide takes
+        self.joined_buf = np.zeros(G, dtype=np.int64)  # those in the fluid runs (interface_exchange)
         self.ghosts_buf = np.zeros(G, dtype=np.int64)  # ghost interface cells
         self.conv_buf = np.zeros(G, dtype=np.int64)  # interface cells marked to convert
         self.band_buf = np.zeros(G, dtype=np.int64)
@@ -109,12 +110,12 @@ class FreeSurface:
         fl = self.fl
         # Without a rheology, interface cells with a fluid neighbour join the fluid runs (their
         # gas links are reconstructed into the gas slots first); the generated kernels then
-        # do the same TRT + Guo collision that interface_collide does.
+        # do the same TRT + Guo collision that interface_exchange_collide does.
         merge = fl.rheology is None
         links = fl.links
-        nr, ni, nl, ng, nf, nw = kf.runs_and_interface(self.shape_arr, self.flat["flag"], self.flag64, merge,
-                                                       self.run_start, self.run_len, self.icells_buf, self.lone_buf,
-                                                       self.ghosts_buf, links.cell_x, links.plane_start, links.wet_buf)
+        nr, ni, nl, nj, ng, nf, nw = kf.runs_and_interface(
+            self.shape_arr, self.flat["flag"], self.flag64, merge, self.run_start, self.run_len, self.icells_buf,
+            self.lone_buf, self.joined_buf, self.ghosts_buf, links.cell_x, links.plane_start, links.wet_buf)
         links.cells = links.wet_buf[:nw]
         fl.run_start = self.run_start[:nr]
         fl.run_len = self.run_len[:nr]
@@ -122,6 +123,7 @@ class FreeSurface:
         fl.fluid_cells = nf
         self.icells = self.icells_buf[:ni]
         self.lone = self.lone_buf[:nl]
+        self.joined = self.joined_buf[:nj]
         self.ghosts = self.ghosts_buf[:ng]
 
     # -- time step -----------------------------------------------------------------------------
@@ -131,18 +133,19 @@ class FreeSurface:
         G, sx, sy, sz = fl.G, *self.strides
         p = fl.parity
         src, dst = p * Q * G, (1 - p) * Q * G
-        kf.interface_exchange(fl.F, src, G, sx, sy, sz, self.icells, f["flag"], f["mass"], f["phi"], self.wall_dm, RHO_GAS,
-                              *fl.g, self.rho_in)
-        fl.collide_runs()
         rh = fl.rheology
         model = -1 if rh is None else rh.model_id
         if self.iclipped.shape[0] < len(self.lone):
             self.iclipped = np.zeros(2 * len(self.lone), dtype=np.int64)
         clipped = self.iclipped[: len(self.lone)]
         clipped[:] = 0
-        kf.interface_collide(fl.F, src, dst, G, sx, sy, sz, self.lone, f["flag"], fl.omp, fl.omm,
-                             *fl.g, self.tau_flat, fl.rparams, model, rh is not None and rh.collision == "trt",
-                             clipped)
+        common = (fl.F, src, G, sx, sy, sz)
+        fields = (f["flag"], f["mass"], f["phi"], self.wall_dm, RHO_GAS, *fl.g, self.rho_in)
+        kf.interface_exchange(*common, self.joined, *fields)  # before the runs: they pull its gas slots
+        fl.collide_runs()
+        # after the runs: with a rheology the interface cells take the fluid's tau of this step
+        kf.interface_exchange_collide(*common, self.lone, *fields, dst, fl.omp, fl.omm, self.tau_flat, fl.rparams,
+                                      model, rh is not None and rh.collision == "trt", clipped)
         fl.parity = p = 1 - p
         base = p * Q * G
         if self.needs_mom:  # overlapped with mark

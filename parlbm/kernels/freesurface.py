@@ -20,6 +20,8 @@ F layout and cell numbering: see codegen.py (x fastest; `base` = 19 G copy). Per
 fields (flag, mass, phi, ...) are passed as flat views of the Fortran-ordered ghosted arrays,
 indexed by the same flat cell index; `shape` is the ghosted block shape.
 """
+import re
+
 import numba
 import numpy as np
 
@@ -56,54 +58,69 @@ def _off_src(q: int) -> str:
     return f"({int(C[q, 0])} * sx + {int(C[q, 1])} * sy + {int(C[q, 2])} * sz)"
 
 
-def _interface_exchange_source():
-    """Source of interface_exchange, unrolled over q: the cell's 19 populations are loaded
-    once into scalars (a loop would load them again after every gas-slot store, which the
-    compiler must assume may alias them). Same operations in the same order as the loop
-    over q (moments as in boundary.cell_moments): the same bits."""
-    lines = ["def interface_exchange(F, src, G, sx, sy, sz, cells, flag, mass, phi, wall_dm, rho_gas, gx, gy, gz,",
-             "                       rho_in):",
-             "    n = cells.shape[0]",
-             "    for t in numba.prange(n):",
-             "        x = cells[t]",
-             "        if t + AHEAD < n:",  # the loads of a later cell overlap this one's work
-             "            xa = cells[t + AHEAD]",
-             "            prefetch_cell(F, src, G, xa)",
-             "            prefetch_read(phi, xa)",
-             "            prefetch_write(mass, xa)"]
-    lines += [f"            prefetch_read(F, src + {q} * G + xa - {_off_src(q)})" for q in range(1, 19)]
-    lines += [f"        f{q} = F[src + {q} * G + x]" for q in range(19)]
-    lines += sum_lines("        ", "r0")
-    lines += ["        vx = (jx - 0.5 * r0 * gx) / r0",
-              "        vy = (jy - 0.5 * r0 * gy) / r0",
-              "        vz = (jz - 0.5 * r0 * gz) / r0",
-              "        dm = 0.0",
-              "        phx = phi[x]",
-              "        usq = 1.5 * (vx * vx + vy * vy + vz * vz)",
-              "        k, nx, ny, nz, d = surface_plane(flag, phi, x, sx, sy, sz, gx, gy, gz)",
-              "        rs = f0"]  # the density the cell streams in: its pulled populations summed in q order
+def _exchange_lines(store_gas: bool) -> list[str]:
+    """Body lines (8-space indent, in the loop over the listed cells t, x = cells[t]) of the
+    mass exchange and gas reconstruction of interface cell x: its own populations o0..o18
+    (for its velocity and the populations it sends out), the 19 it pulls into f0..f18 (the
+    gas ones reconstructed), mass[x] and rho_in[x] updated; `store_gas`: the reconstructed
+    ones also written into the gas slots the cell pulls (for the stream-collide kernels).
+    Unrolled over q: the populations stay in scalars (a loop would load them again after every
+    gas-slot store, which the compiler must assume may alias them). Same operations in the
+    same order as the loop over q it replaced (moments as in boundary.cell_moments): the same
+    bits."""
+    L = ["        if t + AHEAD < n:",  # the loads of a later cell overlap this one's work
+         "            xa = cells[t + AHEAD]",
+         "            prefetch_cell(F, src, G, xa)",
+         "            prefetch_read(phi, xa)",
+         "            prefetch_write(mass, xa)"]
+    L += [f"            prefetch_read(F, src + {q} * G + xa - {_off_src(q)})" for q in range(1, 19)]
+    L += [f"        o{q} = F[src + {q} * G + x]" for q in range(19)]
+    L += [re.sub(r"\bf(\d+)\b", r"o\1", line) for line in sum_lines("        ", "r0")]
+    L += ["        vx = (jx - 0.5 * r0 * gx) / r0",
+          "        vy = (jy - 0.5 * r0 * gy) / r0",
+          "        vz = (jz - 0.5 * r0 * gz) / r0",
+          "        dm = 0.0",
+          "        phx = phi[x]",
+          "        usq = 1.5 * (vx * vx + vy * vy + vz * vz)",
+          "        k, nx, ny, nz, d = surface_plane(flag, phi, x, sx, sy, sz, gx, gy, gz)",
+          "        f0 = o0",
+          "        rs = f0"]  # the density the cell streams in: its pulled populations summed in q order
     for q in range(1, 19):
         qb = int(OPPOSITE[q])
-        lines += [f"        y = x - {_off_src(q)}",
-                  "        fy = flag[y]",
-                  "        if fy == GAS:",
-                  f"            v = gas_link({q}, gas_link_density({q}, rho_gas, k, nx, ny, nz, d), vx, vy, vz, usq, f{qb})",
-                  f"            F[src + {q} * G + y] = v",
-                  "        else:",
-                  f"            v = F[src + {q} * G + y]",
-                  "            if fy == FLUID:",
-                  f"                dm += v - f{qb}",
-                  "            elif fy == INTERFACE:",
-                  f"                dm += 0.5 * (phx + phi[y]) * (v - f{qb})",
-                  "        rs = rs + v"]
-    lines.append("        mass[x] += dm + wall_dm[x]")
-    lines.append("        rho_in[x] = rs")
-    return "\n".join(lines) + "\n"
+        L += [f"        y = x - {_off_src(q)}",
+              "        fy = flag[y]",
+              "        if fy == GAS:",
+              f"            f{q} = gas_link({q}, gas_link_density({q}, rho_gas, k, nx, ny, nz, d), vx, vy, vz, usq, o{qb})"]
+        if store_gas:
+            L.append(f"            F[src + {q} * G + y] = f{q}")
+        L += ["        else:",
+              f"            f{q} = F[src + {q} * G + y]",
+              "            if fy == FLUID:",
+              f"                dm += f{q} - o{qb}",
+              "            elif fy == INTERFACE:",
+              f"                dm += 0.5 * (phx + phi[y]) * (f{q} - o{qb})",
+              f"        rs = rs + f{q}"]
+    L.append("        mass[x] += dm + wall_dm[x]")
+    L.append("        rho_in[x] = rs")
+    return L
+
+
+_EXCHANGE_ARGS = "F, src, G, sx, sy, sz, cells, flag, mass, phi, wall_dm, rho_gas, gx, gy, gz, rho_in"
+
+
+def _interface_exchange_source():
+    """Source of interface_exchange (see _exchange_lines)."""
+    lines = [f"def interface_exchange({_EXCHANGE_ARGS}):",
+             "    n = cells.shape[0]",
+             "    for t in numba.prange(n):",
+             "        x = cells[t]"]
+    return "\n".join(lines + _exchange_lines(True)) + "\n"
 
 
 exec(compile(_interface_exchange_source(), __file__, "exec"))  # a real file name: numba can cache it
 interface_exchange = numba.njit(parallel=True, cache=True)(interface_exchange)  # noqa: F821
-interface_exchange.__doc__ = """Mass exchange and gas reconstruction of the interface cells, before streaming.
+interface_exchange.__doc__ = """Mass exchange and gas reconstruction of the listed interface cells (those the
+    stream-collide kernels take: interface_exchange_collide does the others), before streaming.
 
     Reads F copy `src` (post-collision; solid slots filled), flag, phi (fill of the previous
     step, ghosts too). Writes rho_in[x], the density each listed cell streams in (its 19
@@ -126,19 +143,11 @@ def _lin(q: int, v: tuple) -> str:
     return _dot(q, v) if q else "0.0"
 
 
-def _interface_collide_source():
-    """Source of interface_collide, unrolled over q like interface_exchange (the 19 pulled
-    populations stay in registers; cells a few ahead are prefetched). The same operations in
-    the same order as the loop over q it replaces: the same bits."""
-    L = ["def interface_collide(F, src, dst, G, sx, sy, sz, cells, flag, omp, omm, gx, gy, gz, tau, rparams,",
-         "                      model_id, trt, clipped):",
-         "    n = cells.shape[0]",
-         "    for t in numba.prange(n):",
-         "        x = cells[t]",
-         "        if t + AHEAD < n:",
-         "            xa = cells[t + AHEAD]"]
-    L += [f"            prefetch_read(F, src + {q} * G + xa - {_off_src(q)})" for q in range(19)]
-    L += [f"        f{q} = F[src + {q} * G + x - {_off_src(q)}]" for q in range(19)]
+def _collide_lines() -> list[str]:
+    """Body lines (8-space indent) colliding interface cell x from its pulled populations
+    f0..f18 into F copy `dst`: TRT (BGK when omm == omp) with Guo forcing, the same operations
+    in the same order as the loop over q they replaced (the same bits)."""
+    L = []
     L.append("        nfluid = 0")  # counted without a branch per neighbour (their flags are random)
     L += [f"        nfluid += flag[x - {_off_src(q)}] == FLUID" for q in range(1, 19)]
     L += sum_lines("        ")
@@ -155,7 +164,7 @@ def _interface_collide_source():
         "        if model_id >= 0:",
         "            # The stress of an interface cell is not resolved (a third of its links are",
         "            # reconstructed from the gas, and its own strain rate would make it an unyielded",
-        "            # skin): it takes the mean relaxation time of its fluid neighbours of the last step",
+        "            # skin): it takes the mean relaxation time of its fluid neighbours in this step",
         "            # (or the plastic / reference value), like the bulk just beneath it.",
         "            ts = 0.0",
         "            nt = 0",
@@ -189,19 +198,30 @@ def _interface_collide_source():
               f"        F[dst + {q} * G + x] = (f{q} - wp * (0.5 * (f{q} + f{qb}) - 0.5 * (eq + eqb))"
               f" - wm * (0.5 * (f{q} - f{qb}) - 0.5 * (eq - eqb))"
               f" + sp * {w!r} * (9.0 * cu * cF - 3.0 * uF) + sm * {w!r} * 3.0 * cF)"]
-    return "\n".join(L) + "\n"
+    return L
 
 
-exec(compile(_interface_collide_source(), __file__, "exec"))  # a real file name: numba can cache it
-interface_collide = numba.njit(parallel=True, cache=True)(interface_collide)  # noqa: F821
-interface_collide.__doc__ = """Stream and collide the listed interface cells (after interface_exchange), for those the
-    generated kernels do not take: cells without a fluid neighbour, and every interface cell
-    of a scene with a rheology.
+def _interface_exchange_collide_source():
+    """Source of interface_exchange_collide: _exchange_lines (without the gas-slot stores:
+    the pulled populations stay in registers) then _collide_lines, in one pass over the cells."""
+    lines = [f"def interface_exchange_collide({_EXCHANGE_ARGS}, dst, omp, omm, tau, rparams, model_id,",
+             "                               trt, clipped):",
+             "    n = cells.shape[0]",
+             "    for t in numba.prange(n):",
+             "        x = cells[t]"]
+    return "\n".join(lines + _exchange_lines(False) + _collide_lines()) + "\n"
 
-    Reads F copy `src` (gas and solid slots filled), flag. Writes F copy `dst` of the listed
-    cells. Collision: TRT (BGK when omm == omp) with Guo forcing of the force rho g. With a
-    rheology (model_id >= 0) the relaxation time is the mean of the fluid neighbours' (stored
-    in the stateful flat `tau`); clipped[t] = 0 (never clipped). Otherwise omp, omm are used.
+
+exec(compile(_interface_exchange_collide_source(), __file__, "exec"))  # a real file name: numba can cache it
+interface_exchange_collide = numba.njit(parallel=True, cache=True)(interface_exchange_collide)  # noqa: F821
+interface_exchange_collide.__doc__ = """Mass exchange, gas reconstruction, streaming and collision of the listed interface cells,
+    those the stream-collide kernels do not take: cells without a fluid neighbour, and every
+    interface cell of a scene with a rheology. What interface_exchange does (the gas
+    populations are pulled from registers, not stored), then the collision into copy `dst`:
+    TRT (BGK when omm == omp) with Guo forcing of the force rho g. With a rheology (model_id
+    >= 0) the relaxation time is the mean of the fluid neighbours' (stored in the stateful
+    flat `tau`, written by the stream-collide kernels, which run first); clipped[t] = 0 (never
+    clipped). Otherwise omp, omm are used.
     """
 
 
@@ -555,7 +575,7 @@ def _scan(flag, flag64, i, end, value):
 
 
 @numba.njit(inline="always")
-def _scan_row(flag, flag64, merge, row, nx, sx, sy, sz, run_start, run_len, icells, lone, nr, ni, nl, nf):
+def _scan_row(flag, flag64, merge, row, nx, sx, sy, sz, run_start, run_len, icells, lone, joined, nr, ni, nl, nj, nf):
     """runs_and_interface on one row (flat index of its i = 0 cell); returns the counters."""
     i = 1
     s = -1  # start of the open run
@@ -583,6 +603,8 @@ def _scan_row(flag, flag64, merge, row, nx, sx, sy, sz, run_start, run_len, icel
             ni += 1
             if merge and _has_neighbour(flag, x, FLUID, sx, sy, sz):
                 inrun = True
+                joined[nj] = x
+                nj += 1
             else:
                 lone[nl] = x
                 nl += 1
@@ -598,20 +620,21 @@ def _scan_row(flag, flag64, merge, row, nx, sx, sy, sz, run_start, run_len, icel
         run_start[nr] = row + s
         run_len[nr] = nx - 1 - s
         nr += 1
-    return nr, ni, nl, nf
+    return nr, ni, nl, nj, nf
 
 
 @numba.njit(parallel=True, cache=True)
-def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, lone, ghosts, cell_x, plane_start,
-                       wet):
+def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, lone, joined, ghosts, cell_x,
+                       plane_start, wet):
     """Runs along x of the cells the generated kernels stream and collide, the list of
     INTERFACE cells (interior), in (k, j, i) order, and the INTERFACE cells of the ghost
     layer. `flag64` views the flags' first len // 8 * 8 bytes as uint64. Runs hold FLUID
-    cells and, with `merge`, the INTERFACE cells that have a FLUID neighbour; `lone` gets the
-    other interface cells (interface_collide takes them). Writes into the preallocated
-    arrays (run_start, run_len: at least nz * ny * (nx // 2 + 1); icells, lone: the cell
-    count); returns (runs, interface cells, lone cells, ghost interface cells, fluid cells,
-    wetted link cells). The wetted link cells: the indices c of the link cells (flat cell
+    cells and, with `merge`, the INTERFACE cells that have a FLUID neighbour (also listed in
+    `joined`: interface_exchange takes them); `lone` gets the other interface cells
+    (interface_exchange_collide takes them). Writes into the preallocated
+    arrays (run_start, run_len: at least nz * ny * (nx // 2 + 1); icells, lone, joined: the
+    cell count); returns (runs, interface cells, lone cells, joined cells, ghost interface
+    cells, fluid cells, wetted link cells). The wetted link cells: the indices c of the link cells (flat cell
     cell_x[c], sorted; those of plane k are [plane_start[k], plane_start[k + 1])) that are
     FLUID or INTERFACE, into wet (as long as cell_x): Links.fill visits only those, so its
     threads share the wetted walls, not the walls of the whole block.
@@ -619,19 +642,21 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
     nx, ny, nz = shape[0], shape[1], shape[2]
     sx, sy, sz = 1, nx, nx * ny
     rcap = ny * (nx // 2 + 1)  # runs of one plane at most
-    counts = np.zeros((nz, 5), dtype=np.int64)
+    counts = np.zeros((nz, 6), dtype=np.int64)
     for k in numba.prange(1, nz - 1):
         nr = k * rcap
         ni = k * nx * ny
         nl = ni
+        nj = ni
         nf = 0
         for j in range(1, ny - 1):
-            nr, ni, nl, nf = _scan_row(flag, flag64, merge, nx * (j + ny * k), nx, sx, sy, sz, run_start, run_len,
-                                       icells, lone, nr, ni, nl, nf)
+            nr, ni, nl, nj, nf = _scan_row(flag, flag64, merge, nx * (j + ny * k), nx, sx, sy, sz, run_start,
+                                           run_len, icells, lone, joined, nr, ni, nl, nj, nf)
         counts[k, 0] = nr - k * rcap
         counts[k, 1] = ni - k * nx * ny
         counts[k, 2] = nl - k * nx * ny
         counts[k, 3] = nf
+        counts[k, 5] = nj - k * nx * ny
         nw = plane_start[k]
         for c in range(plane_start[k], plane_start[k + 1]):
             f = flag[cell_x[c]]
@@ -642,6 +667,7 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
     nr = 0
     ni = 0
     nl = 0
+    nj = 0
     nf = 0
     nw = 0
     for k in range(1, nz - 1):  # compact in plane order (moves go down only)
@@ -652,12 +678,15 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
             icells[ni + t] = icells[k * nx * ny + t]
         for t in range(counts[k, 2]):
             lone[nl + t] = lone[k * nx * ny + t]
+        for t in range(counts[k, 5]):
+            joined[nj + t] = joined[k * nx * ny + t]
         for t in range(counts[k, 4]):
             wet[nw + t] = wet[plane_start[k] + t]
         nw += counts[k, 4]
         nr += counts[k, 0]
         ni += counts[k, 1]
         nl += counts[k, 2]
+        nj += counts[k, 5]
         nf += counts[k, 3]
     ng = 0
     for k in range(nz):
@@ -668,4 +697,4 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
             else:
                 ng = _ghost_interfaces(flag, flag64, row, row + 1, ghosts, ng)
                 ng = _ghost_interfaces(flag, flag64, row + nx - 1, row + nx, ghosts, ng)
-    return nr, ni, nl, ng, nf, nw
+    return nr, ni, nl, nj, ng, nf, nw
