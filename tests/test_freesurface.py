@@ -204,3 +204,33 @@ def test_obstacle_crossing_the_surface_feels_its_buoyancy():
     for q in range(19):
         fl.F[fl.parity * 19 * fl.G + q * fl.G + gas] = 7.5
     assert np.array_equal(fl.obstacle_forces(), before)
+
+
+def dam_wall(dx):
+    """Water 10 mm deep held at rest by a 2 mm wall across a tank (periodic in y), dry on its
+    other side; dt ~ dx^2 (the same tau at both resolutions)."""
+    return {"name": "dam_wall",
+            "domain": {"size": [0.024, 0.004, 0.024], "dx": dx, "periodic": [False, True, False],
+                       "gravity": [0, 0, -9.81]},
+            "time": {"end": 1.0, "dt": 1e-4 * (dx / 0.001) ** 2},
+            "fluid": {"density": 1000.0, "rheology": "newtonian", "viscosity": 3.0, "collision": "trt",
+                      "fill": [{"shape": "box", "min": [0, 0, 0], "max": [0.012, 0.004, 0.010]}]},
+            "obstacle": [{"name": "dam", "shape": "box", "min": [0.012, 0.0, 0.0], "max": [0.014, 0.004, 0.020]}],
+            "output": {"every": 1.0, "fields": ["fill"]}}
+
+
+def test_dam_holding_water_at_rest_feels_the_hydrostatic_thrust():
+    """The wall's force is rho g h^2 W / 2 along x, nothing vertical (its top is dry), to first
+    order in dx / h: measured 3.24% low at h = 10 cells, 1.64% at 20. The bottom cell's
+    diagonal link into the corner belongs to the floor, not the wall: p(dx/2) / 6 of the
+    thrust, 3.17% at 10 cells."""
+    thrust = 1000.0 * 9.81 * 0.010**2 * 0.004 / 2
+    err = []
+    for dx, steps in ((0.001, 800), (0.0005, 2000)):
+        run = Run(scene_from_dict(dam_wall(dx)), MPI.COMM_SELF, None, progress=False)
+        run.run(steps)
+        row = run.diagnostics()
+        err.append(row["obstacle.dam.force_x"] / thrust - 1)
+        assert abs(row["obstacle.dam.force_z"]) < 1e-5 * thrust
+    assert -0.04 < err[0] < 0 and -0.02 < err[1] < 0, err
+    assert 1.7 < err[0] / err[1] < 2.3, err  # first order
