@@ -12,7 +12,7 @@ import numpy as np
 from parlbm import geometry
 from parlbm.kernels import boundary as kb
 from parlbm.kernels.codegen import cell_strides
-from parlbm.lattice import C, FACES, MIRROR
+from parlbm.lattice import C, FACES, MIRROR, OPPOSITE
 
 GAS, FLUID, INTERFACE, SOLID, PARTICLE = 0, 1, 2, 3, 4
 FIRST_OBSTACLE = 7
@@ -178,6 +178,15 @@ class Links:
         self.g_cell_start = np.flatnonzero(np.diff(self.g_x, prepend=-1, append=-2)).astype(np.int64)
         self.cells = np.arange(self.g_cell_start.size - 1, dtype=np.int64)  # those fill_links visits (a free surface sets it)
         self.table = table
+        # The obstacles' links, obstacle by obstacle: those of obstacle o are
+        # obstacle_links[obstacle_span[o]:obstacle_span[o + 1]] (indices into x), c_qb of each.
+        nobst = len(table.kind) - FIRST_OBSTACLE
+        by = np.argsort(self.bid, kind="stable")
+        by = by[self.bid[by] >= FIRST_OBSTACLE]
+        self.obstacle_links = by.astype(np.int64)
+        self.obstacle_span = np.searchsorted(self.bid[by], FIRST_OBSTACLE + np.arange(nobst + 1)).astype(np.int64)
+        self.obstacle_c = C[OPPOSITE[self.q[by]]].astype(np.float64)
+        self.obstacle_m = np.zeros(by.size)
         # Links through which mass can cross the domain boundary.
         face = (self.bid >= 1) & (self.bid <= 6)
         axis = np.where(face, table.face_axis[np.clip(self.bid, 0, len(table.face_axis) - 1)], 0)
@@ -216,6 +225,22 @@ class Links:
             return 0.0
         return kb.open_link_flux(F, base, G, self.sx, self.sy, self.sz, self.x, self.q, self.open,
                                  flag.ravel(order="K"))
+
+    def obstacle_forces(self, comm, F, base, G, flag):
+        """Momentum-exchange force on each obstacle (lattice units), (n obstacles, 3), summed
+        over all ranks exactly per link (diagnostics.exact_sum): the same bits on any
+        decomposition. Collective."""
+        from parlbm.diagnostics import exact_sum
+
+        fs, rho_gas = self.fs_args[0], self.fs_args[3]
+        kb.link_momentum(F, base, G, self.sx, self.sy, self.sz, self.x, self.q, self.obstacle_links,
+                         flag.ravel(order="K"), fs, rho_gas, self.obstacle_m)
+        out = np.zeros((len(self.obstacle_span) - 1, 3))
+        for o in range(out.shape[0]):
+            lo, hi = self.obstacle_span[o], self.obstacle_span[o + 1]
+            for a in range(3):
+                out[o, a] = exact_sum(comm, self.obstacle_m[lo:hi] * self.obstacle_c[lo:hi, a])
+        return out
 
     def forces(self, F, base, G, flag, out):
         """Momentum-exchange force per boundary id (faces and obstacles; lattice units) into

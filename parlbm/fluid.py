@@ -126,6 +126,11 @@ class Fluid:
         self.links.forces(self.F, self.parity * Q * self.G, self.G, self.flag, self.forces)
         return self.forces
 
+    def obstacle_forces_global(self, comm):
+        """Momentum-exchange force on each obstacle (lattice units), (n obstacles, 3), over all
+        ranks: the same bits on any decomposition (Links.obstacle_forces). Collective."""
+        return self.links.obstacle_forces(comm, self.F, self.parity * Q * self.G, self.G, self.flag)
+
     def moments(self):
         """(rho, u) of the interior cells, pre-collision (lattice units). Local."""
         lx, ly, lz = (int(s) for s in self.sub.shape)

@@ -169,9 +169,9 @@ class Run:
                "wall_seconds": now - self.sim.wall_start if self.sim.wall_start else 0.0,
                "mlups": steps * comm.allreduce(self._active_cells()) / wall / 1e6 if steps else 0.0,
                "particle_count": 0}
-        forces = comm.allreduce(self.fluid.obstacle_forces().copy())
+        forces = self.fluid.obstacle_forces_global(comm)
         for o, obst in enumerate(self.scene.obstacles):
-            fo = p.force_si(forces[boundaries.FIRST_OBSTACLE + o])
+            fo = p.force_si(forces[o])
             for a, ax in enumerate("xyz"):
                 row[f"obstacle.{obst.name}.force_{ax}"] = float(fo[a])
         return row

@@ -93,13 +93,26 @@ def test_dam_break_mass_exact(dam_runs):
         assert front[-1] > 0.04  # the surge ran past the bump
 
 
+def series(out):
+    with open(os.path.join(out, "series.csv")) as fh:
+        return list(csv.DictReader(fh))
+
+
 @pytest.mark.parametrize("n", [2, 3])
 def test_dam_break_bit_identical(dam_runs, n):
+    """Snapshots, and the series' sums (mass, energy, the force on the bump), to the bit."""
     for step in (1000, 2000):
         ref, got = read(dam_runs[1], step), read(dam_runs[n], step)
         for name in ref:
             assert np.array_equal(ref[name], got[name]), (name, step, n)
     assert (read(dam_runs[1], 2000)["flag"] == 2).sum() > 50  # there is a free surface
+    ref, got = series(dam_runs[1]), series(dam_runs[n])
+    cols = ["fluid_mass", "kinetic_energy", "max_velocity", "front_position_x"]
+    cols += [c for c in ref[0] if c.startswith("obstacle.")]
+    assert len(cols) == 7 and len(ref) == len(got)
+    for a, b in zip(ref, got):
+        assert [a[c] for c in cols] == [b[c] for c in cols], (n, a["step"])
+    assert max(abs(float(r["obstacle.bump.force_x"])) for r in ref) > 0  # the surge hits the bump
 
 
 def block(half):

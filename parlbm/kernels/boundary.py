@@ -240,13 +240,27 @@ def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, lin
             wall_dm[x0] = dm
 
 
+@numba.njit(inline="always")
+def _link_momentum(F, base, G, sx, sy, sz, x, q, flag, fs, rho_gas):
+    """Momentum link (x, q) moves into the solid along c_qb: f*_qb(x) + f_q(y); with a free
+    surface (fs) relative to the gas pressure, and 0 from a gas cell (see link_forces)."""
+    if fs and flag[x] == 0:
+        return 0.0
+    y = x - (_C[q, 0] * sx + _C[q, 1] * sy + _C[q, 2] * sz)
+    m = F[base + _OPP[q] * G + x] + F[base + q * G + y]
+    if fs:
+        m -= 2.0 * _W[q] * rho_gas
+    return m
+
+
 @numba.njit(cache=True)
 def link_forces(F, base, G, sx, sy, sz, link_x, link_q, link_bid, first, nbid, flag, fs, rho_gas, out):
     """Momentum exchange on links with boundary id >= first: out[b] += (f*_qb(x) + f_q(y)) c_qb.
 
     Reads F copy at `base` after fill_links, flag (flat). Writes out (nbid, 3), zeroed first.
     The force is the one the fluid exerts on the solid (lattice units). Serial, in link order:
-    the sum is deterministic on one rank.
+    the sum is deterministic on one rank (link_momentum gives the terms, for sums that are the
+    same on any decomposition).
 
     Free surface (fs true): the force relative to the gas pressure (rho_gas), the one the flow
     exerts: each link of a liquid cell gives (f*_qb(x) + f_q(y) - 2 w_q rho_gas) c_qb, one of a
@@ -260,18 +274,21 @@ def link_forces(F, base, G, sx, sy, sz, link_x, link_q, link_bid, first, nbid, f
         b = link_bid[l]
         if b < first:
             continue
-        x = link_x[l]
         q = link_q[l]
-        if fs and flag[x] == 0:
-            continue
         qb = _OPP[q]
-        y = x - (_C[q, 0] * sx + _C[q, 1] * sy + _C[q, 2] * sz)
-        m = F[base + qb * G + x] + F[base + q * G + y]
-        if fs:
-            m -= 2.0 * _W[q] * rho_gas
+        m = _link_momentum(F, base, G, sx, sy, sz, link_x[l], q, flag, fs, rho_gas)
         out[b, 0] += m * _C[qb, 0]
         out[b, 1] += m * _C[qb, 1]
         out[b, 2] += m * _C[qb, 2]
+
+
+@numba.njit(cache=True)
+def link_momentum(F, base, G, sx, sy, sz, link_x, link_q, links, flag, fs, rho_gas, out):
+    """out[t] = the momentum link links[t] moves into the solid along c_qb (the terms of
+    link_forces, for an exact sum over ranks)."""
+    for t in range(links.shape[0]):
+        l = links[t]
+        out[t] = _link_momentum(F, base, G, sx, sy, sz, link_x[l], link_q[l], flag, fs, rho_gas)
 
 
 @numba.njit(parallel=True, cache=True)

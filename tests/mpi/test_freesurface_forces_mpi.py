@@ -14,9 +14,9 @@ pytestmark = [pytest.mark.mpi(min_size=2), pytest.mark.timeout(300)]
 
 
 def test_buoyancy_on_any_rank_count():
-    """The half-immersed cube of fluidcases.buoyancy_tank on all ranks (slabs cut it; the ranks' link
-    sums are added) and on each rank alone: the same force to 1e-12 relative (the sum over
-    ranks differs from one rank's in order only), within 1% of rho g V_submerged."""
+    """The half-immersed cube of fluidcases.buoyancy_tank on all ranks (slabs cut it) and on
+    each rank alone: the same force, to the bit (an exact sum over the links), within 1% of
+    rho g V_submerged."""
     world = MPI.COMM_WORLD
     rows = []
     for comm in (world, MPI.COMM_SELF):
@@ -24,5 +24,5 @@ def test_buoyancy_on_any_rank_count():
         run.run(300)
         rows.append(run.diagnostics())
     par, one = (np.array([r[f"obstacle.block.force_{a}"] for a in "xyz"]) for r in rows)
-    assert np.abs(par - one).max() < 1e-12 * BUOYANCY_N, (par, one)
+    assert np.array_equal(par, one), (par, one)
     assert abs(par[2] / BUOYANCY_N - 1) < 0.01
