@@ -149,7 +149,9 @@ class Run:
         cell_mass = p.density * p.dx**3
         mass = self.liquid_mass() * cell_mass
         u2 = (u * u).sum(axis=-1)
-        ke = exact_sum(comm, 0.5 * (rho * u2)[fluid]) * cell_mass * (p.dx / p.dt) ** 2
+        # the liquid's: an interface cell holds fill * rho of it (a splash of nearly empty
+        # cells counted at full density overstated a drop's energy by 29%)
+        ke = exact_sum(comm, 0.5 * (fill * rho * u2)[fluid]) * cell_mass * (p.dx / p.dt) ** 2
         umax = comm.allreduce(float(np.sqrt(u2.max())) if u2.size else 0.0, op=_max())
         xs = np.nonzero((fill >= 0.5).any(axis=(1, 2)))[0]
         front_local = (int(xs.max()) + int(self.sub.start[0]) + 1) * p.dx if xs.size else -math.inf

@@ -247,3 +247,27 @@ def test_dam_holding_water_at_rest_feels_the_hydrostatic_thrust():
         assert abs(row["obstacle.dam.force_z"]) < 1e-5 * thrust
     assert -0.04 < err[0] < 0 and -0.02 < err[1] < 0, err
     assert 1.7 < err[0] / err[1] < 2.3, err  # first order
+
+
+def test_kinetic_energy_is_the_liquids():
+    """series.csv's kinetic_energy is 1/2 sum m |u|^2 of the liquid: a drop (radius 6.3 cells,
+    632 interface cells) moving as a whole at U gives 1/2 M U^2 with M = fluid_mass, to
+    round-off. Interface cells hold fill * rho of liquid; counted at full density they gave
+    1.29 times that."""
+    from parlbm.boundaries import fill_fraction
+
+    d = {"name": "drop",
+         "domain": {"size": [0.024, 0.024, 0.024], "dx": 0.001, "periodic": [True, True, True],
+                    "gravity": [0, 0, 0]},
+         "time": {"end": 1.0, "dt": 1e-4},
+         "fluid": {"density": 1000.0, "rheology": "newtonian", "viscosity": 3.0, "collision": "trt",
+                   "fill": [{"shape": "sphere", "center": [0.012, 0.012, 0.012], "radius": 0.0063}]},
+         "output": {"every": 1.0, "fields": ["fill"]}}
+    run = Run(scene_from_dict(d), MPI.COMM_SELF, None, progress=False)
+    U = 0.02  # lattice
+    run.fs.initialise(fill_fraction(run.scene, run.units, run.sub), 1.0, (U, 0.0, 0.0))
+    assert (run.fluid.flag == 2).sum() > 500
+    row = run.diagnostics()
+    u_si = U * run.units.dx / run.units.dt
+    assert row["kinetic_energy"] / (0.5 * row["fluid_mass"] * u_si**2) == pytest.approx(1.0, abs=1e-12)
+
