@@ -226,7 +226,7 @@ class Links:
         return kb.open_link_flux(F, base, G, self.sx, self.sy, self.sz, self.x, self.q, self.open,
                                  flag.ravel(order="K"))
 
-    def obstacle_forces(self, comm, F, base, G, flag):
+    def obstacle_forces_global(self, comm, F, base, G, flag):
         """Momentum-exchange force on each obstacle (lattice units), (n obstacles, 3), summed
         over all ranks exactly per link (diagnostics.exact_sum): the same bits on any
         decomposition. Collective."""

@@ -79,7 +79,7 @@ COVERAGE = {
     "fluid.boundary_inflow": "state fluid/boundary_inflow (global total, put on rank 0)",
     "fluid.pending_inflow": "derived: recomputed by Fluid.prepare()",
     "fluid.forces": "derived: recomputed by Fluid.obstacle_forces()",
-    "fluid.links.obstacle_m": "scratch of Links.obstacle_forces (the obstacles' link momenta)",
+    "fluid.links.obstacle_m": "scratch of Links.obstacle_forces_global (the obstacles' link momenta)",
     # rheology (non-Newtonian fluid)
     "fluid.tau_field": "state fluid/tau (relaxation times: the Newton start of the next step)",
     "fluid.clipped": "derived: counted anew in each step",

@@ -128,8 +128,8 @@ class Fluid:
 
     def obstacle_forces_global(self, comm):
         """Momentum-exchange force on each obstacle (lattice units), (n obstacles, 3), over all
-        ranks: the same bits on any decomposition (Links.obstacle_forces). Collective."""
-        return self.links.obstacle_forces(comm, self.F, self.parity * Q * self.G, self.G, self.flag)
+        ranks: the same bits on any decomposition (Links.obstacle_forces_global). Collective."""
+        return self.links.obstacle_forces_global(comm, self.F, self.parity * Q * self.G, self.G, self.flag)
 
     def moments(self):
         """(rho, u) of the interior cells, pre-collision (lattice units). Local."""

@@ -149,7 +149,7 @@ def fill_no_slip_runs(F, base, G, run_q, run_start, run_len, chunk, off):
     """No-slip bounce-back by runs: for run r, the link cells x = run_start[r] + t (t <
     run_len[r]) all have a no-slip link in direction q = run_q[r], and the solid slot
     (q, x - c_q) of copy `base` gets f*_qb(x). off[q] is the flat offset of c_q. A wall
-    parallel to x gives runs as long as the block, so this is a plain copy; fill_links does
+    normal to y or z gives runs as long as the block, so this is a plain copy; fill_links does
     the other kinds. Each slot is written once; threads take chunks of runs [chunk[c],
     chunk[c + 1]) of about equal link counts. Gas cells get theirs too: nobody pulls them."""
     for c in numba.prange(chunk.shape[0] - 1):
@@ -169,7 +169,8 @@ def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, lin
     for the link cells c listed in `cells` (all of them; in a free-surface run the fluid and
     interface ones, which kernels.freesurface.runs_and_interface lists). The links of cell c
     are link_x[cell_start[c]:cell_start[c + 1]]; link_code = q + 32 kind + 256 boundary id
-    (one load per link).
+    (one load per link). Links.fill passes the links other than no-slip ones here
+    (fill_no_slip_runs takes those).
 
     Free surface (fs true; otherwise wall_dm, phi are not touched): a free-slip link of an
     interface cell whose source is gas is the mirror image of a gas link and is reconstructed

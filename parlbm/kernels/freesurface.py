@@ -631,10 +631,10 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
     layer. `flag64` views the flags' first len // 8 * 8 bytes as uint64. Runs hold FLUID
     cells and, with `merge`, the INTERFACE cells that have a FLUID neighbour (also listed in
     `joined`: interface_exchange takes them); `lone` gets the other interface cells
-    (interface_exchange_collide takes them). Writes into the preallocated
-    arrays (run_start, run_len: at least nz * ny * (nx // 2 + 1); icells, lone, joined: the
-    cell count); returns (runs, interface cells, lone cells, joined cells, ghost interface
-    cells, fluid cells, wetted link cells). The wetted link cells: the indices c of the link cells (flat cell
+    (interface_exchange_collide takes them). Writes into the preallocated arrays (run_start,
+    run_len: at least nz * ny * (nx // 2 + 1); icells, lone, joined: the cell count); returns
+    (runs, interface cells, lone cells, joined cells, ghost interface cells, fluid cells,
+    wetted link cells). The wetted link cells: the indices c of the link cells (flat cell
     cell_x[c], sorted; those of plane k are [plane_start[k], plane_start[k + 1])) that are
     FLUID or INTERFACE, into wet (as long as cell_x): Links.fill visits only those, so its
     threads share the wetted walls, not the walls of the whole block.

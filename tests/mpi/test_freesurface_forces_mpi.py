@@ -10,6 +10,8 @@ from parlbm.runner import Run
 from parlbm.scene import scene_from_dict
 from fluidcases import BUOYANCY_N, buoyancy_tank
 
+# It compares a run split over the ranks with the same run on one rank: it needs 2 ranks or
+# more, and tools/run_tests.sh runs it on 2 and on 3 (the serial pass leaves the mpi tests out).
 pytestmark = [pytest.mark.mpi(min_size=2), pytest.mark.timeout(300)]
 
 
