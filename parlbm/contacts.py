@@ -161,6 +161,12 @@ class CellGrid:
             lo, hi = np.zeros(3), np.ones(3) * h
         else:
             lo, hi = cx[:nc].min(axis=0), cx[:nc].max(axis=0)
+            if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+                # NaN cell indices would end in an integer division by zero (SIGFPE) in the kernels
+                from parlbm.errors import InstabilityError
+
+                raise InstabilityError("DEM: a particle position is not finite (NaN or inf): the contact "
+                                       "forces blew up; lower the DEM time step or soften the material")
         ext = np.maximum(hi - lo, h)
         while np.prod(np.floor(ext / h) + 1) > 2 * nc + 64:
             h *= 1.26

@@ -362,6 +362,33 @@ def _obstacle_gap(typ, par, px, py, pz):
         c[ax] = par[ax] + tc
     dx, dy, dz = c[0] - px, c[1] - py, c[2] - pz
     d = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if d == 0.0:  # exactly on the surface: the normal of the face it lies on (no 0/0)
+        n = [0.0, 0.0, 0.0]
+        if typ == 0:
+            for a in range(3):
+                if p[a] <= par[a]:
+                    n[a] = 1.0
+                    break
+                if p[a] >= par[3 + a]:
+                    n[a] = -1.0
+                    break
+        else:
+            ax = int(par[3])
+            t = p[ax] - par[ax]
+            if t <= 0.0:
+                n[ax] = 1.0
+            elif t >= par[5]:
+                n[ax] = -1.0
+            else:
+                rho = 0.0
+                for a in range(3):
+                    if a != ax:
+                        rho += (p[a] - par[a]) ** 2
+                rho = math.sqrt(rho)
+                for a in range(3):
+                    if a != ax and rho > 0.0:
+                        n[a] = -(p[a] - par[a]) / rho
+        return 0.0, n[0], n[1], n[2]
     return d, dx / d, dy / d, dz / d
 
 
@@ -467,7 +494,10 @@ def contact_forces(n, dt, pid, x, v, w, m, mat, cfirst, cpar, cloc, cx, cr,
                 j = cpar[kk]
                 dx, dy, dz = cx[kk, 0] - cx[k, 0], cx[kk, 1] - cx[k, 1], cx[kk, 2] - cx[k, 2]
                 d = math.sqrt(dx * dx + dy * dy + dz * dz)
-                nx, ny, nz = dx / d, dy / d, dz / d
+                if d > 0.0:
+                    nx, ny, nz = dx / d, dy / d, dz / d
+                else:  # coincident centres: a fixed axis, opposite for the partner (no 0/0)
+                    nx, ny, nz = (1.0 if pid[i] < pid[j] else -1.0), 0.0, 0.0
                 rj = cr[kk]
                 delta = ri + rj - d
                 rstar = ri * rj / (ri + rj)
