@@ -217,6 +217,8 @@ class Particles:
     materials: tuple[Material, ...]
     groups: tuple[Group, ...] = ()
     particles: tuple[Particle, ...] = ()
+    relax_overlaps: bool = False  # push overlapping particles apart before the run (else refuse)
+    relaxed: str | None = None    # what the relaxation did (a line for the user), if it moved any
 
     def material(self, name: str) -> Material:
         """The material called name."""
@@ -730,14 +732,14 @@ def _particles(root, dom: Domain) -> Particles | None:
     pt = _table(root, "", "particles", None)
     if pt is None:
         return None
-    _keys(pt, "particles", ("material", "group", "particle"))
+    _keys(pt, "particles", ("material", "group", "particle", "relax_overlaps"))
     materials = _materials(pt)
     names = tuple(m.name for m in materials)
     groups = tuple(_group(g, f"particles.group[{i}]", dom, names)
                    for i, g in enumerate(_tables(pt, "particles", "group")))
     parts = tuple(_particle(t, f"particles.particle[{i}]", dom, names)
                   for i, t in enumerate(_tables(pt, "particles", "particle")))
-    return Particles(materials, groups, parts)
+    return Particles(materials, groups, parts, relax_overlaps=_bool(pt, "particles", "relax_overlaps", False))
 
 
 def _output(root, dom: Domain, time: Time, has_fluid: bool, has_particles: bool) -> Output:
@@ -827,9 +829,290 @@ def _validate(root: dict, default_name: str) -> Scene:
     boundary, wall_material = _boundary(root, dom, names)
     has_particles = particles is not None and bool(particles.groups or particles.particles)
     output = _output(root, dom, time, fluid is not None, has_particles)
-    return Scene(name=name, domain=dom, time=time, fluid=fluid, boundary=boundary,
-                 wall_material=wall_material, obstacles=obstacles, particles=particles, output=output,
-                 parallel=_parallel(root), numerics=_numerics(root), description=description, raw=root)
+    scene = Scene(name=name, domain=dom, time=time, fluid=fluid, boundary=boundary,
+                  wall_material=wall_material, obstacles=obstacles, particles=particles, output=output,
+                  parallel=_parallel(root), numerics=_numerics(root), description=description, raw=root)
+    return scene
+
+
+# ----------------------------------------------------------------------------- particle placement
+
+# Overlap allowed when a scene is read, as a fraction of the smaller (component) radius: a
+# deeper overlap between two particles, or of a particle with a wall or an obstacle, is
+# refused (or relaxed apart with particles.relax_overlaps = true). Placed lattices and
+# random packings touch at most (overlap 0); the contact law would shoot deeper overlaps apart.
+OVERLAP_TOLERANCE = 1e-3
+RELAX_ITERATIONS = 500
+_SHOWN = 3  # overlaps named in a refusal
+
+
+def _components(allp, shapes):
+    """World positions (K, 3), radii (K,) and owning particle index (K,) of every component sphere."""
+    import numpy as np
+
+    st = allp["shape"]
+    cnt = shapes.count[st]
+    owner = np.repeat(np.arange(len(st)), cnt)
+    k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    comp = shapes.first[st][owner] + k
+    R = allp["radius"][owner]
+    off = shapes.off[comp] * R[:, None]
+    q = allp["q"][owner]
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    M = np.empty((len(owner), 3, 3))
+    M[:, 0, 0], M[:, 0, 1], M[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    M[:, 1, 0], M[:, 1, 1], M[:, 1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    M[:, 2, 0], M[:, 2, 1], M[:, 2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    cx = allp["x"][owner] + np.einsum("kij,kj->ki", M, off)
+    return cx, shapes.rad[comp] * R, owner
+
+
+def _pairs(cx, cr, owner):
+    """Component pairs (a, b) of different particles whose spheres overlap (a < b), by a cell hash."""
+    import numpy as np
+
+    n = len(cr)
+    if n < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    h = 2.0 * float(cr.max())
+    cell = np.floor((cx - cx.min(axis=0)) / h).astype(np.int64)
+    dims = cell.max(axis=0) + 3
+    key = ((cell[:, 0] + 1) * dims[1] + cell[:, 1] + 1) * dims[2] + cell[:, 2] + 1
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    A, B = [], []
+    for ox in (-1, 0, 1):
+        for oy in (-1, 0, 1):
+            for oz in (-1, 0, 1):
+                nk = key + (ox * dims[1] + oy) * dims[2] + oz
+                lo = np.searchsorted(skey, nk, "left")
+                hi = np.searchsorted(skey, nk, "right")
+                cnt = hi - lo
+                if not cnt.any():
+                    continue
+                a = np.repeat(np.arange(n), cnt)
+                b = order[np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)]
+                keep = a < b
+                A.append(a[keep])
+                B.append(b[keep])
+    a, b = np.concatenate(A), np.concatenate(B)
+    keep = owner[a] != owner[b]
+    a, b = a[keep], b[keep]
+    d2 = ((cx[a] - cx[b]) ** 2).sum(axis=1)
+    near = d2 < (cr[a] + cr[b]) ** 2
+    return a[near], b[near]
+
+
+def _obstacle_distance(region, P):
+    """Signed distance (m; > 0 outside) of points P (K, 3) to a box/sphere/cylinder obstacle,
+    and the unit normal pointing out of the obstacle at the nearest surface point."""
+    import numpy as np
+
+    if region.shape == "sphere":
+        v = P - np.asarray(region.center)
+        d = np.linalg.norm(v, axis=1)
+        n = np.where(d[:, None] > 0, v / np.maximum(d, 1e-300)[:, None], [1.0, 0.0, 0.0])
+        return d - region.radius, n
+    if region.shape == "box":
+        lo, hi = np.asarray(region.min), np.asarray(region.max)
+        c = np.clip(P, lo, hi)
+        v = P - c
+        d = np.linalg.norm(v, axis=1)
+        n = v / np.maximum(d, 1e-300)[:, None]
+        inside = d == 0
+        if inside.any():  # depth to the nearest face
+            Q = P[inside]
+            depths = np.concatenate([Q - lo, hi - Q], axis=1)
+            f = depths.argmin(axis=1)
+            n_in = np.zeros((len(Q), 3))
+            n_in[np.arange(len(Q)), f % 3] = np.where(f < 3, -1.0, 1.0)
+            d[inside] = -depths[np.arange(len(Q)), f]
+            n[inside] = n_in
+        return d, n
+    if region.shape == "cylinder":
+        ax = "xyz".index(region.axis)
+        base = np.asarray(region.base)
+        t = P[:, ax] - base[ax]
+        r = P - base
+        r[:, ax] = 0.0
+        rho = np.linalg.norm(r, axis=1)
+        u = np.where(rho[:, None] > 0, r / np.maximum(rho, 1e-300)[:, None], np.eye(3)[(ax + 1) % 3])
+        e = np.eye(3)[ax]
+        dr, dt = rho - region.radius, np.maximum(-t, t - region.height)
+        inside = (dr < 0) & (dt < 0)
+        out_d = np.sqrt(np.maximum(dr, 0) ** 2 + np.maximum(dt, 0) ** 2)
+        nr, nt = np.maximum(dr, 0)[:, None] * u, (np.maximum(dt, 0) * np.where(t < 0, -1.0, 1.0))[:, None] * e
+        n = (nr + nt) / np.maximum(out_d, 1e-300)[:, None]
+        side = dr > dt  # inside: the nearer surface
+        n_in = np.where(side[:, None], u, np.where(t[:, None] < region.height / 2, -e, e))
+        d = np.where(inside, np.maximum(dr, dt), out_d)
+        n = np.where(inside[:, None], n_in, n)
+        return d, n
+    return None, None  # cones are not solid to particles (the DEM refuses them itself)
+
+
+def _overlaps(scene, cx, cr, owner):
+    """Every overlap deeper than the tolerance: list of (depth, kind, a, b, normal) with kind
+    "pair" (components a, b; normal from a to b), "wall" (component a, wall b) or
+    "obstacle" (component a, obstacle b); normal: the direction to push component a."""
+    import numpy as np
+
+    from parlbm.contacts import walls
+
+    out = []
+    a, b = _pairs(cx, cr, owner)
+    if len(a):
+        v = cx[b] - cx[a]
+        d = np.linalg.norm(v, axis=1)
+        depth = cr[a] + cr[b] - d
+        bad = depth > OVERLAP_TOLERANCE * np.minimum(cr[a], cr[b])
+        for i in np.nonzero(bad)[0]:
+            n = v[i] / d[i] if d[i] > 0 else None
+            out.append((float(depth[i]), "pair", int(a[i]), int(b[i]), n))
+    pts, nrm, _ = walls(scene, scene.domain.size)
+    for w in range(len(pts)):
+        s_ = (cx - pts[w]) @ nrm[w]
+        depth = cr - s_
+        for i in np.nonzero(depth > OVERLAP_TOLERANCE * cr)[0]:
+            out.append((float(depth[i]), "wall", int(i), w, nrm[w]))
+    for o, obst in enumerate(scene.obstacles):
+        d, n = _obstacle_distance(obst.region, cx)
+        if d is None:
+            continue
+        depth = cr - d
+        for i in np.nonzero(depth > OVERLAP_TOLERANCE * cr)[0]:
+            out.append((float(depth[i]), "obstacle", int(i), o, n[i]))
+    return out
+
+
+def _source(scene, pid):
+    """Which scene entry particle `pid` comes from (ids: groups in order, then explicit particles)."""
+    from parlbm.particles import _counts
+
+    P = scene.particles
+    start = 0
+    for g, grp in enumerate(P.groups):
+        dia = grp.psd.diameters if grp.psd else (grp.diameter,)
+        frac = grp.psd.mass_fractions if grp.psd else (1.0,)
+        n = int(_counts(grp, dia, frac).sum())
+        if pid < start + n:
+            return f"particles.group[{g}]"
+        start += n
+    return f"particles.particle[{pid - start}]"
+
+
+def _describe_overlap(scene, ov, allp, owner):
+    depth, kind, a, b, _ = ov
+    pa = int(owner[a])
+
+    def where(p):
+        x = allp["x"][p]
+        return f"id {int(allp['id'][p])} ({_source(scene, p)}) at ({x[0]:.6g}, {x[1]:.6g}, {x[2]:.6g}) m"
+
+    if kind == "pair":
+        pb = int(owner[b])
+        same = bool((allp["x"][pa] == allp["x"][pb]).all())
+        return (f"{where(pa)} and {where(pb)} " + ("coincide" if same else f"overlap by {depth:.3g} m"))
+    faces = [f for f in FACES if not scene.domain.periodic[FACES.index(f) // 2]
+             and scene.boundary[f].type in ("no_slip", "free_slip", "velocity")]
+    what = f"the wall {faces[b]}" if kind == "wall" else f'the obstacle "{scene.obstacles[b].name}"'
+    return f"{where(pa)} cuts {depth:.3g} m into {what}"
+
+
+def check_placement(scene):
+    """Validate the initial particle placement of a scene: coincident or overlapping particles
+    (deeper than OVERLAP_TOLERANCE of the smaller radius) and particles cutting into walls or
+    obstacles raise SceneError with their ids and positions; with particles.relax_overlaps the
+    movable particles (explicit ones, and group spheres when every group is of spheres) are
+    pushed apart first and the scene returned with them as explicit particles. Not collective;
+    deterministic (every rank gets the same answer)."""
+    import dataclasses
+
+    import numpy as np
+
+    from parlbm.particles import ShapeTable, generate
+
+    P = scene.particles
+    shapes = ShapeTable()
+    try:
+        allp = generate(scene, shapes)
+    except ValueError as exc:
+        raise SceneError("particles", None, "", raw=f"scene error: particles: {exc}") from None
+    cx, cr, owner = _components(allp, shapes)
+    found = _overlaps(scene, cx, cr, owner)
+    if not found:
+        return scene
+    tol = f"tolerance {OVERLAP_TOLERANCE:g} of the smaller radius"
+    if not P.relax_overlaps:
+        found.sort(key=lambda o: -o[0])
+        shown = "; ".join(_describe_overlap(scene, o, allp, owner) for o in found[:_SHOWN])
+        more = f" (and {len(found) - _SHOWN} more)" if len(found) > _SHOWN else ""
+        raise SceneError("particles", None, "", raw=(
+            f"scene error: particles: {len(found)} overlap(s) in the initial placement ({tol}): {shown}{more}; "
+            "move them apart, or set particles.relax_overlaps = true to push them apart before the run"))
+    all_spheres = all(g.shape == "sphere" for g in P.groups)
+    n_groups = len(allp["id"]) - len(P.particles)
+    movable = np.ones(len(allp["id"]), bool) if all_spheres else np.arange(len(allp["id"])) >= n_groups
+    x0 = allp["x"].copy()
+    lo, hi = np.zeros(3), np.asarray(scene.domain.size, float)
+    for it in range(RELAX_ITERATIONS):
+        move = np.zeros_like(allp["x"])
+        stuck = None
+        for depth, kind, a, b, n in found:
+            pa = owner[a]
+            step = depth * (1.0 + 1e-3) + 1e-12 * cr[a]
+            if kind == "pair":
+                pb = owner[b]
+                if n is None:  # coincident: a fixed direction per pair (deterministic)
+                    ang = 2.399963229728653 * (pa + 1) * (pb + 1)
+                    n = np.array([math.cos(ang), math.sin(ang), 0.3])
+                    n /= np.linalg.norm(n)
+                share = 0.5 if movable[pa] and movable[pb] else 1.0
+                for p, sgn in ((pa, -1.0), (pb, 1.0)):
+                    if movable[p]:
+                        move[p] += sgn * share * step * n
+                if not (movable[pa] or movable[pb]):
+                    stuck = (depth, kind, a, b, n)
+            elif movable[pa]:
+                move[pa] += step * n
+            else:
+                stuck = (depth, kind, a, b, n)
+        if stuck is not None:
+            raise SceneError("particles.relax_overlaps", True, "", raw=(
+                "scene error: particles.relax_overlaps = true: cannot move "
+                + _describe_overlap(scene, stuck, allp, owner)
+                + " (only spheres are moved, and group particles only when every group is of spheres)"))
+        allp["x"] = np.clip(allp["x"] + move, lo, hi)
+        cx, cr, owner = _components(allp, shapes)
+        found = _overlaps(scene, cx, cr, owner)
+        if not found:
+            break
+    else:
+        found.sort(key=lambda o: -o[0])
+        raise SceneError("particles.relax_overlaps", True, "", raw=(
+            f"scene error: particles.relax_overlaps = true: {len(found)} overlap(s) remain after "
+            f"{RELAX_ITERATIONS} relaxation sweeps ({tol}), e.g. {_describe_overlap(scene, found[0], allp, owner)}: "
+            "the particles do not fit; use fewer or smaller ones or a larger region"))
+    moved = np.linalg.norm(allp["x"] - x0, axis=1)
+    names = [m.name for m in P.materials]
+    parts = list(P.particles)
+    groups = P.groups
+    first = 0
+    if all_spheres and moved[:n_groups].any():  # group spheres moved: all become explicit (same ids)
+        groups, first = (), 0
+        parts = [None] * len(allp["id"])
+    else:
+        first = n_groups
+    for p in range(first, len(allp["id"])):
+        k = p - first
+        old = P.particles[p - n_groups] if p >= n_groups else None
+        parts[k] = Particle(tuple(float(v) for v in allp["x"][p]), 2.0 * float(allp["radius"][p]),
+                            names[int(allp["mat"][p])],
+                            old.velocity if old else (0.0, 0.0, 0.0), old.angular_velocity if old else (0.0, 0.0, 0.0))
+    note = (f"particles.relax_overlaps: {int((moved > 0).sum())} particle(s) moved apart before the run "
+            f"(largest move {moved.max():.3g} m, {it + 1} sweep(s))")
+    return dataclasses.replace(scene, particles=dataclasses.replace(P, groups=tuple(groups), particles=tuple(parts),
+                                                                  relaxed=note))
 
 
 # ----------------------------------------------------------------------------- overrides
@@ -901,7 +1184,8 @@ def scene_from_dict(d: dict, overrides=(), *, name: str = "scene") -> Scene:
 
 
 def load_scene(path, overrides=()) -> Scene:
-    """Read a TOML scene file, apply `--set KEY=VALUE` overrides and validate it."""
+    """Read a TOML scene file, apply `--set KEY=VALUE` overrides and validate it, with its
+    initial particle placement (check_placement: overlaps refused or relaxed apart)."""
     p = Path(path)
     try:
         with open(p, "rb") as fh:
@@ -910,4 +1194,7 @@ def load_scene(path, overrides=()) -> Scene:
         raise SceneError(str(p), None, "", raw=f"scene error: cannot read {p}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(str(p), None, "", raw=f"scene error: {p}: invalid TOML: {exc}") from None
-    return scene_from_dict(d, overrides, name=p.stem)
+    scene = scene_from_dict(d, overrides, name=p.stem)
+    if scene.has_particles:  # the initial placement of a scene file (scene_from_dict leaves it to the caller)
+        scene = check_placement(scene)
+    return scene
