@@ -315,3 +315,140 @@ def assess(params: LatticeParams, scene) -> list[Verdict]:
     else:
         out.append(Verdict("ok", "gravity", f"hydrostatic density variation {h:.3g} (limit {HYDRO_MAX:g})"))
     return out
+
+
+# --------------------------------------------------------------------------- memory per rank
+
+# Resident memory of one rank before any array of the run: interpreter, numpy, numba and its
+# compiled kernels, mpi4py/MPICH, h5py/HDF5 (measured: 180-260 MB RSS of `parlbm run` on a
+# scene of a few thousand cells here).
+BASE_BYTES = 250_000_000
+# Particle records per owned particle (ParticleStore: the record of ~1.4 kB with 24 contact
+# slots, the second contact table, the step's contact scratch, ghost copies) and per particle
+# of the whole scene on every rank (the initial placement every rank generates).
+PARTICLE_OWNED_BYTES = 4_500
+PARTICLE_GLOBAL_BYTES = 200
+
+
+@dataclass
+class MemoryEstimate:
+    """Bytes of the largest rank's share of a run (largest block of the process grid).
+
+    ``parts``: name -> bytes of the arrays that live through the run; ``transient``: the
+    largest temporary peak on top of them (set-up, a snapshot or a checkpoint); ``base``: the
+    process itself (BASE_BYTES). ``per_rank`` is their sum."""
+
+    ranks: int
+    dims: tuple
+    block: tuple          # interior cells of the largest block
+    parts: dict
+    transient: int
+    transient_source: str
+    base: int = BASE_BYTES
+
+    @property
+    def persistent(self) -> int:
+        return int(sum(self.parts.values()))
+
+    @property
+    def per_rank(self) -> int:
+        return self.base + self.persistent + self.transient
+
+    def summary(self, top=3) -> str:
+        """The largest items, e.g. "populations 30.2 GB, free surface 12.1 GB, set-up 2.1 GB"."""
+        items = sorted(self.parts.items(), key=lambda kv: -kv[1])[:top]
+        items.append((self.transient_source, self.transient))
+        return ", ".join(f"{k} {fmt_bytes(v)}" for k, v in items if v > 0)
+
+
+def fmt_bytes(n) -> str:
+    n = float(n)
+    for unit, f in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
+        if n >= f:
+            return f"{n / f:.3g} {unit}"
+    return f"{n / 1e3:.3g} kB"
+
+
+def particle_count(scene) -> int:
+    """Particles the scene places (groups and explicit ones), without placing them."""
+    if not scene.has_particles:
+        return 0
+    from parlbm.particles import _counts
+
+    n = len(scene.particles.particles)
+    for g in scene.particles.groups:
+        dia = g.psd.diameters if g.psd else (g.diameter,)
+        frac = g.psd.mass_fractions if g.psd else (1.0,)
+        n += int(_counts(g, dia, frac).sum())
+    return n
+
+
+def memory_estimate(scene, params: LatticeParams, ranks: int = 1, dims="auto") -> MemoryEstimate:
+    """Memory of the largest rank of a run on ``ranks`` ranks with process grid ``dims``
+    ("auto" or (px, py, pz)). Counts every array the run allocates per cell of the ghosted
+    block (populations, flags, boundary ids, rheology, free surface, halo buffers, wall links),
+    the particle records and the largest temporary peak. Raises ValueError for a process grid
+    that does not fit the ranks or the lattice. Not collective."""
+    from decomposition.cartesian import ProcessGrid
+
+    grid = ProcessGrid.geometry(ranks, 0, params.shape, scene.domain.periodic, dims)
+    block = tuple(-(-n // p) for n, p in zip(params.shape, grid.dims))  # the largest block
+    ghosted = tuple(n + 2 for n in block)
+    G, L = math.prod(ghosted), math.prod(block)
+    shell = G - L
+    isz = ITEMSIZE[params.precision]
+    parts = {}
+    fluid = scene.fluid
+    transient, source = 0, "set-up"
+    if fluid is not None:
+        parts["populations"] = 2 * Q * G * isz
+        parts["flags and boundary ids"] = 3 * G
+        # wall links: 5 per cell next to a wall or an obstacle (~70 bytes each: 6 int64
+        # columns, the no-slip runs, the free-slip and obstacle tables)
+        wall_cells = 0
+        for a in range(3):
+            if not scene.domain.periodic[a]:
+                wall_cells += 2 * math.prod(block[b] for b in range(3) if b != a) / grid.dims[a]
+        for o in scene.obstacles:
+            r = o.region
+            if r.shape == "box":
+                e = [hi - lo for lo, hi in zip(r.min, r.max)]
+                area = 2 * (e[0] * e[1] + e[1] * e[2] + e[0] * e[2])
+            elif r.shape == "sphere":
+                area = 4 * math.pi * r.radius ** 2
+            else:
+                area = 2 * math.pi * r.radius * (r.radius + (r.height or 0.0))
+            wall_cells += area / params.dx ** 2 / ranks
+        parts["wall links"] = int(5 * 70 * min(wall_cells, L))
+        parts["fluid runs"] = 2 * 8 * (ghosted[1] * ghosted[2] * 2)
+        if fluid.rheology != "newtonian":
+            parts["rheology (tau)"] = 8 * G
+        # halo buffers (faces with another rank beyond): 5 populations
+        # cross a face, both copies, send + receive
+        face = 0
+        for a in range(3):
+            if grid.dims[a] > 1:  # (a periodic wrap onto the same rank copies in place)
+                face += 2 * math.prod(ghosted[b] for b in range(3) if b != a)
+        halo = 2 * 2 * 5 * face * isz
+        if scene.free_surface:
+            # mass, phi, share, momentum (4), wall_dm, rho_in: float64; six int64 cell lists,
+            # the run buffers (G/2 each), flag_tmp, band_mark, mark_new
+            parts["free surface"] = (3 + 4 + 2) * 8 * G + 6 * 8 * G + 2 * 8 * (G // 2) + 3 * G
+            halo += 2 * face * (1 + 3 * 8 + 2 * 5 * isz + 4 * 8)
+        parts["halo buffers"] = halo
+        # set-up: fill fraction, liquid depth, initial density (float64), solid mask, gas masks
+        setup = (3 * 8 + 3) * G if scene.free_surface else (2 * 8 + 1 + 8) * G
+        # a snapshot: density and velocity moments, the SI copies of the fields written
+        field_bytes = {"fill": 8, "flag": 2, "velocity": 48, "density": 16, "pressure": 16, "viscosity": 24,
+                       "shear_rate": 16}
+        snap = (32 + sum(field_bytes.get(f, 8) for f in scene.output.fields)) * L
+        ckpt = (Q * isz + (2 * 8 + 1 if scene.free_surface else 0)) * L
+        transient, source = max((setup, "set-up"), (snap, "snapshot"), (ckpt, "checkpoint"))
+    elif "flag" in scene.output.fields:
+        parts["flags (snapshots)"] = 4 * G
+    n = particle_count(scene)
+    if n:
+        owned = -(-n // ranks) + 64
+        parts["particles"] = PARTICLE_OWNED_BYTES * owned + PARTICLE_GLOBAL_BYTES * n
+    return MemoryEstimate(ranks=int(ranks), dims=tuple(grid.dims), block=block, parts=parts,
+                          transient=int(transient), transient_source=source)
