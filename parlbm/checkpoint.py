@@ -50,6 +50,7 @@ import os
 import re
 import shutil
 import signal
+import sys
 import time as _time
 from pathlib import Path
 
@@ -58,10 +59,13 @@ import numpy as np
 import parlbm
 from parlbm.errors import UserError
 
+from numba import njit
+
 # Complete checkpoints kept per run.  `output.checkpoint_keep` is not in the scene schema
 # (DESIGN.md); this constant stands in for it.
 KEEP = 2
-FORMAT = 1
+FORMAT = 2  # 2: every dataset carries a "checksum" attribute (verified on restart)
+CHECKSUM_ATTR = "checksum"
 STATE_FILE = "state.h5"
 MARKER = "COMPLETE"
 KINDS = ("field", "global", "particles")
@@ -140,12 +144,34 @@ def checkpoint_name(step) -> str:
 
 def is_complete(path) -> bool:
     """True if ``path`` has a COMPLETE marker and its state file has the recorded size."""
+    return damage(path) is None
+
+
+def damage(path):
+    """None for a complete checkpoint folder, else why it is not (a phrase): no marker (the
+    write was interrupted), an unreadable marker, a missing state file, or a state file whose
+    size differs from the recorded one (damaged or truncated)."""
     path = Path(path)
     try:
-        info = json.loads((path / MARKER).read_text())
-        return (path / info["file"]).stat().st_size == int(info["bytes"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
+        text = (path / MARKER).read_text()
+    except FileNotFoundError:
+        return (f"incomplete (no {MARKER} marker: it was being written when the run stopped, "
+                f"or {MARKER} was removed)")
+    except OSError as exc:
+        return f"damaged (its {MARKER} marker cannot be read: {exc.strerror})"
+    try:
+        info = json.loads(text)
+        name, size = info["file"], int(info["bytes"])
+    except (ValueError, KeyError, TypeError):
+        return f"damaged (its {MARKER} marker is not valid)"
+    try:
+        got = (path / name).stat().st_size
+    except OSError:
+        return f"damaged ({name} is missing)"
+    if got != size:
+        return (f"damaged or truncated ({name} has {got} bytes, its {MARKER} marker records {size}; "
+                "a copy that did not finish, a full disk, or a changed file)")
+    return None
 
 
 def list_checkpoints(root):
@@ -169,13 +195,18 @@ def resolve(path) -> Path:
     if not p.exists():
         raise CheckpointError(f"--restart {path}: no such checkpoint folder")
     if (p / STATE_FILE).exists() or (p / MARKER).exists() or _DIR_RE.match(p.name):
-        if not is_complete(p):
-            raise CheckpointError(f"--restart {path}: the checkpoint is incomplete (no valid {MARKER} "
-                                  f"marker: it was being written when the run stopped); use an older one")
+        why = damage(p)
+        if why is not None:
+            raise CheckpointError(f"--restart {path}: the checkpoint is {why}; use an older one")
         return p
     for root in (p, p / "checkpoints"):
-        found = [c for c in list_checkpoints(root) if c[2]]
+        all_ = list_checkpoints(root)
+        found = [c for c in all_ if c[2]]
         if found:
+            newer = [c for c in all_ if c[0] > found[-1][0] and (c[1] / MARKER).exists()]
+            for step, q, _ in newer:  # a damaged newer one is skipped, not silently
+                print(f"warning: checkpoint {q} is {damage(q)}: restarting from {found[-1][1]} instead",
+                      file=sys.stderr, flush=True)
             return found[-1][1]
     raise CheckpointError(f"--restart {path}: no complete checkpoint found there")
 
@@ -353,6 +384,89 @@ def _check_plans(comm, plan, err, what):
     return infos
 
 
+# --------------------------------------------------------------------------- checksums
+#
+# Each dataset carries the attribute "checksum": sum over its elements of (element's bits as an
+# unsigned integer) x mix(global element index), mod 2^64, as 16 hex digits. mix (splitmix64,
+# made odd) depends on the element's place in the global dataset only, so the sum of the
+# ranks' partial sums is the same on any decomposition (written on 4 ranks, verified on 2),
+# and any change of one element changes it (an odd factor is invertible mod 2^64).
+
+_M64 = (1 << 64) - 1
+
+
+@njit(cache=True)
+def _checksum_rows(words, grow, rowlen, off):
+    """Partial checksum of `words` (2-D unsigned array: local rows of a dataset viewed as
+    words) whose row r starts at global word grow[r] * rowlen + off. Reads: all arguments."""
+    h = np.uint64(0)
+    for r in range(words.shape[0]):
+        base = np.uint64(grow[r]) * np.uint64(rowlen) + np.uint64(off)
+        for w in range(words.shape[1]):
+            z = base + np.uint64(w) + np.uint64(0x9E3779B97F4A7C15)
+            z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+            z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+            z = (z ^ (z >> np.uint64(31))) | np.uint64(1)
+            h += np.uint64(words[r, w]) * z
+    return h
+
+
+def _words(a):
+    """Contiguous array `a` as unsigned words and the words per element."""
+    a = np.ascontiguousarray(a)
+    size = a.dtype.itemsize
+    for w, t in ((8, np.uint64), (4, np.uint32), (2, np.uint16), (1, np.uint8)):
+        if size % w == 0:
+            return a.reshape(-1).view(t), size // w
+    raise AssertionError(size)
+
+
+def partial_checksum(kind, data, start=None, gshape=None, positions=None) -> int:
+    """This rank's part of a dataset's checksum (see above). field: `data` is the block
+    comps + (lx, ly, lz) at cell `start` of the global cells `gshape`; particles: a column
+    whose rows are the global rows `positions`; global: the whole array. Local."""
+    a = np.ascontiguousarray(data)
+    if a.size == 0:
+        return 0
+    flat, k = _words(a)
+    if kind == "field":
+        comps = a.shape[:-3]
+        C = int(np.prod(comps)) if comps else 1
+        lx, ly, lz = a.shape[-3:]
+        nx, ny, nz = gshape
+        c, i, j = np.meshgrid(np.arange(C), np.arange(lx) + start[0], np.arange(ly) + start[1], indexing="ij")
+        grow = ((c * nx + i) * ny + j).ravel().astype(np.int64)
+        return int(_checksum_rows(flat.reshape(len(grow), lz * k), grow, nz * k, start[2] * k))
+    rows = a.shape[0] if a.ndim else 1
+    width = (a.size // rows) * k
+    grow = np.asarray(positions, np.int64) if kind == "particles" else np.arange(rows, dtype=np.int64)
+    return int(_checksum_rows(flat.reshape(rows, width), grow, width, 0))
+
+
+def _hex(h) -> str:
+    return f"{int(h) & _M64:016x}"
+
+
+def _plan_checksums(comm, plan, infos, start, gshape):
+    """{dataset path: checksum hex} of every dataset the plan writes. COLLECTIVE."""
+    names, parts = [], []
+    for (name, kind, data, _), info in zip(plan, infos):
+        if kind == "field":
+            names.append(name)
+            parts.append(partial_checksum(kind, data, start, gshape))
+        elif kind == "global":
+            names.append(name)
+            parts.append(partial_checksum(kind, data) if comm.Get_rank() == 0 else 0)
+        else:
+            for col, tail, dt in info["schema"]:
+                rows = data.get(col, np.zeros((0,) + tuple(tail), dt))[info["local_order"]]
+                names.append(f"{name}/{col}")
+                parts.append(partial_checksum("particles", rows.astype(np.dtype(dt), copy=False),
+                                              positions=info["positions"]))
+    total = [sum(v) for v in zip(*comm.allgather(parts))] if comm.Get_size() > 1 else parts
+    return {n: _hex(t) for n, t in zip(names, total)}
+
+
 # --------------------------------------------------------------------------- write
 
 def write_checkpoint(run, out_dir=None) -> str:
@@ -387,6 +501,9 @@ def write_checkpoint(run, out_dir=None) -> str:
                 shutil.rmtree(p, ignore_errors=True)
         tmp.mkdir()
 
+    start = tuple(int(s) for s in run.sub.start)
+    gshape = tuple(int(n) for n in run.grid.global_shape)
+    sums = _plan_checksums(comm, plan, infos, start, gshape)
     _on_root(comm, make_tmp, what)
     path = tmp / STATE_FILE
     f = None
@@ -397,8 +514,6 @@ def write_checkpoint(run, out_dir=None) -> str:
     except Exception as exc:  # noqa: BLE001
         err = _describe(exc)
     _agree(comm, err, what)
-    start = tuple(int(s) for s in run.sub.start)
-    gshape = tuple(int(n) for n in run.grid.global_shape)
     rank0 = comm.Get_rank() == 0
     # Every rank runs the same sequence of collective steps; after each one all ranks agree
     # on success, so a failure on one rank never leaves the others waiting.
@@ -409,11 +524,13 @@ def write_checkpoint(run, out_dir=None) -> str:
                 comps = data.shape[:-3]
                 d = f.create_dataset(name, comps + gshape, dtype=data.dtype)
                 d.attrs["kind"] = "field"
+                d.attrs[CHECKSUM_ATTR] = sums[name]
                 _write_collective(d, data, [((0,) * len(comps) + start, data.shape)])
         elif kind == "global":
             def op(name=name, data=data):
                 d = f.create_dataset(name, data.shape, dtype=data.dtype)
                 d.attrs["kind"] = "global"
+                d.attrs[CHECKSUM_ATTR] = sums[name]
                 if rank0 and data.size:
                     d[...] = data
         else:
@@ -423,6 +540,7 @@ def write_checkpoint(run, out_dir=None) -> str:
                 boxes = _runs(info["positions"])
                 for col, tail, dt in info["schema"]:
                     d = g.create_dataset(col, (info["total"],) + tuple(tail), dtype=np.dtype(dt))
+                    d.attrs[CHECKSUM_ATTR] = sums[f"{name}/{col}"]
                     rows = data.get(col, np.zeros((0,) + tuple(tail), dt))[info["local_order"]]
                     _write_collective(d, rows, [((s,) + (0,) * len(tail), (n,) + tuple(tail))
                                                 for s, n in boxes])
@@ -549,8 +667,9 @@ def read_checkpoint(path, run) -> int:
     what = f"reading checkpoint {path} failed"
 
     def check():
-        if not is_complete(path):
-            raise CheckpointError(f"--restart {path}: the checkpoint is incomplete (no valid {MARKER} marker)")
+        why = damage(path)
+        if why is not None:
+            raise CheckpointError(f"--restart {path}: the checkpoint is {why}; use an older one")
         check_scene(path, run.scene)
 
     _on_root(comm, check, what)
@@ -562,7 +681,8 @@ def read_checkpoint(path, run) -> int:
         err = None
     except Exception as exc:  # noqa: BLE001
         err = _describe(exc)
-    _agree(comm, err, what)
+    _agree(comm, err, f"--restart {path}: the checkpoint is damaged or truncated: {STATE_FILE} cannot be opened")
+    sums = []  # (dataset, stored checksum, partial checksum, kind) to verify
     try:
         state, attrs, err = {}, {k: f.attrs[k] for k in f.attrs}, None
         stored = []
@@ -583,13 +703,25 @@ def read_checkpoint(path, run) -> int:
                     raise CheckpointError(f"{what}: state {name!r} has shape {obj.shape}, expected "
                                           f"{comps + gshape}")
                 sel = (slice(None),) * len(comps) + run.sub.global_slices()
-                state[name] = (kind, obj[sel].astype(data.dtype, copy=False))
+                block = obj[sel]
+                if CHECKSUM_ATTR in obj.attrs:
+                    sums.append((name, obj.attrs[CHECKSUM_ATTR], partial_checksum(
+                        "field", block, tuple(int(v) for v in run.sub.start), gshape), "field"))
+                state[name] = (kind, block.astype(data.dtype, copy=False))
             elif kind == "global":
                 state[name] = (kind, obj[()])
+                if CHECKSUM_ATTR in obj.attrs:
+                    sums.append((name, obj.attrs[CHECKSUM_ATTR], partial_checksum("global", state[name][1]), "whole"))
             else:
-                state[name] = (kind, {col: d[()] for col, d in obj.items()})
+                cols = {col: d[()] for col, d in obj.items()}
+                for col, d in obj.items():
+                    if CHECKSUM_ATTR in d.attrs:
+                        sums.append((f"{name}/{col}", d.attrs[CHECKSUM_ATTR], partial_checksum(
+                            "particles", cols[col], positions=np.arange(len(cols[col]))), "whole"))
+                state[name] = (kind, cols)
     except Exception as exc:  # noqa: BLE001
-        err = str(exc) if isinstance(exc, CheckpointError) else f"{what}: {_describe(exc)}"
+        err = str(exc) if isinstance(exc, CheckpointError) else \
+            f"--restart {path}: the checkpoint is damaged: {STATE_FILE} cannot be read ({_describe(exc)})"
     errs = [e for e in comm.allgather(err) if e]
     try:
         f.close()
@@ -597,6 +729,14 @@ def read_checkpoint(path, run) -> int:
         pass
     if errs:
         raise CheckpointError(errs[0])
+    # every rank read the same datasets: sum the fields' partial checksums over the ranks
+    parts = [p if k == "field" else 0 for _, _, p, k in sums]
+    total = [sum(v) for v in zip(*comm.allgather(parts))] if comm.Get_size() > 1 else parts
+    for (name, stored, p, k), t in zip(sums, total):
+        got = _hex(t if k == "field" else p)
+        if str(stored) != got:
+            raise CheckpointError(f"--restart {path}: the checkpoint is damaged: dataset {name} does not match "
+                                  f"its checksum (recorded {stored}, read {got}); use an older checkpoint")
     step = int(attrs["step"])
     err = None
     try:
@@ -691,7 +831,9 @@ class StopRequest:
     check: ~15 us on 2 ranks here, ~1 us on 1), agreed by all ranks in that same Allreduce.
     """
 
-    SIGNALS = ("SIGTERM", "SIGUSR1")
+    SIGNALS = ("SIGTERM", "SIGUSR1", "SIGINT")
+    EXIT_CODES = {"SIGINT": 130}  # a stop by Ctrl-C exits 128 + SIGINT, as a shell expects
+    last = None  # the StopRequest installed last (the command line reads its exit code)
     CHECK_SECONDS = 0.02  # stepping time between two checks (the delay of a stop)
     MAX_EVERY = 1000
     EXIT_SECONDS = 1.0  # kept free for the exit after the last checkpoint (MPI finalize)
@@ -706,8 +848,16 @@ class StopRequest:
         self._last = None  # (step, monotonic time) of the last check
         self._buf = np.zeros(3, dtype=np.int64)
         self._out = np.zeros(3, dtype=np.int64)
+        self.reason = None  # the stop reason every rank agreed on (check)
+        self.interrupts = 0
+
+    @property
+    def exit_code(self) -> int:
+        """Exit code of a run stopped by this request: 130 after Ctrl-C (SIGINT), else 0."""
+        return self.EXIT_CODES.get(self.reason, 0)
 
     def install(self):
+        StopRequest.last = self
         for name in self.SIGNALS:
             sig = getattr(signal, name)
             self.previous[sig] = signal.signal(sig, self._handler)
@@ -722,8 +872,14 @@ class StopRequest:
         self.previous = {}
 
     def _handler(self, signum, frame):
+        name = signal.Signals(signum).name
+        if name == "SIGINT":
+            self.interrupts += 1
+            if self.interrupts > 1:  # a second Ctrl-C: end now, no checkpoint
+                os.write(2, b"second interrupt (SIGINT): stopping at once, without a checkpoint\n")
+                os._exit(130)
         if self.received is None:
-            self.received = signal.Signals(signum).name
+            self.received = name
 
     def margin(self, run):
         """Seconds kept free before the wall-time limit: 2x the checkpoint time (the last
@@ -759,7 +915,8 @@ class StopRequest:
             self._out[:] = self._buf
         self.every = int(-self._out[2])  # the smallest proposal
         if self._out[0]:
-            return self.SIGNALS[int(self._out[0]) - 1]
+            self.reason = self.SIGNALS[int(self._out[0]) - 1]
+            return self.reason
         if self._out[1]:
             return "wall time"
         return None

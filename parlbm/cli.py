@@ -51,8 +51,21 @@ def guarded(func, *args) -> int:
         if code != 0 and _comm().Get_size() > 1:
             _comm().Abort(code)
         return code
+    except KeyboardInterrupt:  # Ctrl-C outside a run's stepping (start-up): no traceback
+        print(f"{_prefix()}interrupted (SIGINT)", file=sys.stderr, flush=True)
+        if _comm().Get_size() > 1:
+            _comm().Abort(INTERRUPTED)
+        return INTERRUPTED
     except BaseException as exc:  # noqa: BLE001 - any failure must end every rank
         return _report_and_abort(exc)
+
+
+INTERRUPTED = 130  # 128 + SIGINT
+
+
+def _prefix():
+    comm = _comm()
+    return "" if comm.Get_size() == 1 else f"[rank {comm.Get_rank()}] "
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -83,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check", help="lattice parameters and stability verdict; no run")
     c.add_argument("scene")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    c.add_argument("--ranks", type=int, default=None, metavar="N",
+                   help="rank count of the run to check (process grid, memory per rank; default: the ranks "
+                        "check runs on)")
+    c.add_argument("--ranks-per-node", type=int, default=None, metavar="M",
+                   help="ranks sharing one node's memory (default: the launcher's figure, else all N)")
+    c.add_argument("--out", default=None, metavar="DIR", help="check that the output folder can be written")
 
     b = sub.add_parser("bench", help="measure memory bandwidth and MLUPS (lbm) or snapshot write bandwidth (io)")
     b.add_argument("suite", nargs="?", choices=("lbm", "io"), default="lbm",
@@ -120,11 +139,17 @@ def _dispatch(argv) -> int:
     if args.command == "check":
         from parlbm.check import main_check
 
-        return main_check(args.scene, args.set)
+        return main_check(args.scene, args.set, args.ranks, args.ranks_per_node, args.out)
     if args.command == "run":
+        from parlbm.check import preflight_run
+        from parlbm.checkpoint import StopRequest
         from parlbm.runner import main_run
 
-        return main_run(args)
+        preflight_run(args)  # grid, memory, fluid cell, output folder: refused before allocating
+        code = main_run(args)
+        # a run stopped by Ctrl-C (SIGINT, agreed by every rank) exits 130, as a shell expects
+        stop = StopRequest.last
+        return stop.exit_code if code == 0 and stop is not None and stop.exit_code else code
     if args.command == "inspect":
         from parlbm.inspect import main_inspect
 
