@@ -214,6 +214,11 @@ def main_bench(args) -> int:
         plan.append(("dambreak3d", "float64", 1, cores, size))
     plan.append(("dambreak3d_run", "float64", 1, cores, n))
     plan.append(("dambreak3d", "float64", 2, 1, n))
+    if args.quick:  # a smoke test of every kind of case, well under 30 s: one MPI run, no 2n, no whole run
+        plan = [("periodic", "float64", 1, cores, n), ("periodic", "float32", 1, cores, n),
+                ("walled", "float64", 1, cores, n), ("periodic", "float64", 2, 1, n),
+                ("solid90", "float64", 1, cores, n), ("tank3d", "float64", 1, cores, n),
+                ("dambreak3d", "float64", 1, cores, n)]  # (the 2-D dam break's set-up alone takes ~12 s)
     print(f"  {'case':14s} {'size':>4s} {'prec':7s} {'ranks':>5s} {'thr':>3s} {'MLUPS':>7s} {'roofline':>8s} "
           f"{'ms/step':>8s} {'B/cell':>7s}")
     for case, prec, ranks, th, size in plan:
