@@ -96,6 +96,34 @@ def field_slice(run_dir, name, plane, step=None):
     return a, extent, ["xyz"[i] for i in others], step, t
 
 
+# SI units of the snapshot fields (DESIGN.md, "Output directory")
+FIELD_UNITS = {"fill": "-", "flag": "0 gas, 1 fluid, 2 interface, 3 solid, 4 particle", "velocity": "m/s",
+               "density": "kg/m^3", "pressure": "Pa", "viscosity": "Pa s", "shear_rate": "1/s"}
+# Colour scale of a field slice: the 1st-99th percentile of its finite cells, so that a few
+# extreme cells (a moving lid's corners) do not make the interior one colour. Fields with a
+# fixed range keep it.
+PERCENTILES = (1.0, 99.0)
+FIXED_RANGES = {"fill": (0.0, 1.0), "flag": (0.0, 4.0)}
+
+
+def color_range(a, field):
+    """(vmin, vmax, description) of the colour scale of slice `a` of `field`."""
+    if field in FIXED_RANGES:
+        lo, hi = FIXED_RANGES[field]
+        return lo, hi, f"full range {lo:g} to {hi:g}"
+    v = a[np.isfinite(a)]
+    if v.size == 0:
+        return 0.0, 1.0, "no finite values"
+    lo, hi = np.percentile(v, PERCENTILES)
+    full = (float(v.min()), float(v.max()))
+    if hi <= lo:
+        lo, hi = full
+        if hi <= lo:
+            lo, hi = lo - 0.5, hi + 0.5
+        return lo, hi, f"full range {full[0]:.3g} to {full[1]:.3g}"
+    return float(lo), float(hi), (f"1st-99th percentile (cells range {full[0]:.3g} to {full[1]:.3g})")
+
+
 def plot(run_dir, out, series=None, field=None, plane=None, step=None):
     """Write the PNG `out`; returns its path."""
     columns = [c.strip() for c in series.split(",") if c.strip()] if series else []
@@ -107,7 +135,14 @@ def plot(run_dir, out, series=None, field=None, plane=None, step=None):
     sl = field_slice(run_dir, field, plane, step) if field else None
     plt = _matplotlib()
     panels = len(columns) + (1 if sl else 0)
-    fig, axes = plt.subplots(panels, 1, figsize=(7, 2.6 * panels + 0.6), squeeze=False)
+    heights = [2.6] * len(columns)
+    width = 7.0
+    if sl:  # the slice panel takes the figure's width, its height from the plane's aspect
+        ext = sl[1]
+        aspect = (ext[3] - ext[2]) / max(ext[1] - ext[0], 1e-300)
+        heights.append(min(max(5.6 * aspect, 1.6), 7.0) + 0.9)
+    fig, axes = plt.subplots(panels, 1, figsize=(width, sum(heights) + 0.6), squeeze=False,
+                             gridspec_kw={"height_ratios": heights})
     axes = list(axes[:, 0])
     if data:
         t, cols = data
@@ -119,12 +154,19 @@ def plot(run_dir, out, series=None, field=None, plane=None, step=None):
     if sl:
         a, extent, labels, s, t = sl
         ax = axes[-1]
-        im = ax.imshow(a.T, origin="lower", extent=extent, aspect="equal", cmap="viridis")
-        fig.colorbar(im, ax=ax, label=field + (" (magnitude)" if field in ("velocity",) else ""))
+        a = np.asarray(a, dtype=float)
+        vmin, vmax, how = color_range(a, field)
+        im = ax.imshow(a.T, origin="lower", extent=extent, aspect="auto", cmap="viridis", vmin=vmin, vmax=vmax,
+                       interpolation="nearest")
+        label = field + (" magnitude" if field == "velocity" else "") + f" ({FIELD_UNITS.get(field, '-')})"
+        fig.colorbar(im, ax=ax, label=f"{label}\n{how}", extend="both" if how.startswith("1st") else "neither")
         ax.set_xlabel(f"{labels[0]} (m)")
         ax.set_ylabel(f"{labels[1]} (m)")
         ax.set_title(f"{field} at {plane}, step {s}, t = {t:.4g} s")
-    fig.suptitle(Path(run_dir).name)
+    if data:
+        fig.suptitle(Path(run_dir).name)
+    else:
+        axes[-1].set_title(f"{Path(run_dir).name}: {axes[-1].get_title()}", fontsize=10)
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
