@@ -76,7 +76,9 @@ class HaloExchange:
       exists (neighbour not ``PROC_NULL``) gets, in the components of its message, the value of
       the interior cell it copies (periodic images included). Other ghost values are untouched.
     * :meth:`reverse`: ghost values are added to the interior cells they are images of, then
-      those ghosts are set to zero. The region of my ghost side d goes to ``neighbour(d)``
+      those ghosts are set to zero. The additions into one cell follow the order of the ghost
+      sides in :data:`OFFSETS`, whether the ghost is this rank's or a neighbour's, so the sums
+      have the same bits on any decomposition. The region of my ghost side d goes to ``neighbour(d)``
       with the components selected for d (those moving out of my block through side d; in
       stencil mode these differ from the components the forward exchange writes there).
       Ghosts without an owner (``PROC_NULL`` side) are untouched.
@@ -103,8 +105,9 @@ class HaloExchange:
         shape, me = subdomain.shape, grid.rank
         self._send, self._recv = [], []          # (peer, tag, byte buffer)
         self._pack = {"fwd": [], "rev": []}      # (buffer view, field view): copy field -> buffer
-        self._unpack = {"fwd": [], "rev": []}    # (field view, buffer view): assign / add
-        self._local = {"fwd": [], "rev": []}     # (dst field view, src field view) for self-neighbours
+        self._unpack = {"fwd": []}               # (field view, buffer view): assign
+        self._local = {"fwd": []}                # (dst field view, src field view) for self-neighbours
+        rev_adds = []                            # (index of ghost side d, interior view, ghost or buffer view)
         self._zero = []                          # ghost views cleared by reverse()
         self.nbytes = 0                          # bytes sent over MPI per exchange
         for d in OFFSETS:
@@ -120,7 +123,7 @@ class HaloExchange:
             if dest == me:  # then source == me too: one block on every periodic axis crossed
                 for qsl, _ in runs:
                     self._local["fwd"].append((a[(qsl,) + ghost_md], a[(qsl,) + inner_d]))
-                    self._local["rev"].append((a[(qsl,) + inner_md], a[(qsl,) + ghost_d]))
+                    rev_adds.append((_INDEX[d], a[(qsl,) + inner_md], a[(qsl,) + ghost_d]))
                     self._zero.append(a[(qsl,) + ghost_d])
                 continue
             if self.comm is None:
@@ -140,7 +143,11 @@ class HaloExchange:
                 self._recv.append((source, tag, buf.reshape(-1).view(np.uint8)))
                 for qsl, msl in runs:
                     self._unpack["fwd"].append((a[(qsl,) + ghost_md], buf[msl]))
-                    self._unpack["rev"].append((a[(qsl,) + inner_md], buf[msl]))
+                    rev_adds.append((_INDEX[d], a[(qsl,) + inner_md], buf[msl]))
+        # reverse() adds in the order of the ghost side d the values come from, whether that
+        # ghost is this rank's (a periodic image) or a neighbour's: the same order, so the same
+        # bits, on any decomposition
+        self._rev_adds = [(dst, src) for _, dst, src in sorted(rev_adds, key=lambda t: t[0])]
         self._requests = None
 
     def _post(self, mode):
@@ -192,10 +199,8 @@ class HaloExchange:
         Blocking. Collective over the grid's communicator.
         """
         self._post("rev")
-        for dst, src in self._local["rev"]:
+        self._wait()
+        for dst, src in self._rev_adds:  # in ghost-side order, local images and messages alike
             np.add(dst, src, out=dst)
         for view in self._zero:
             view[...] = 0
-        self._wait()
-        for dst, src in self._unpack["rev"]:
-            np.add(dst, src, out=dst)

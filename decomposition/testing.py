@@ -64,22 +64,31 @@ def expected_reverse(blocks, arrays, global_shape, periodic, stencil=None):
 
     ``blocks`` is a list of (start, shape) and ``arrays`` the matching (ncomp, ghosted) fields
     before the call. Interiors get their own value plus every ghost image of them (in the
-    components that ghost sends); sent ghosts become zero, the others keep their values.
+    components that ghost sends), added in the order of the ghost sides in OFFSETS; sent
+    ghosts become zero, the others keep their values.
     """
+    from decomposition.halo import OFFSETS
+
     ncomp = arrays[0].shape[0]
     total = np.zeros((ncomp,) + tuple(global_shape), dtype=np.result_type(*arrays))
-    masks = []
-    for (start, shape), arr in zip(blocks, arrays):
+    masks, boxes = [], []
+    for (start, shape), arr in zip(blocks, arrays):  # every interior its own value first
         raw, wrapped, side, ok = ghost_box(start, shape, global_shape, periodic)
         interior = _all([s == 0 for s in side])
         idx = np.broadcast_arrays(*wrapped)
-        mq = []
-        for q in range(ncomp):
-            sent = ~interior & _all(ok) & _selected(stencil, q, side, +1)
-            take = interior | sent
-            np.add.at(total[q], tuple(i[take] for i in idx), arr[q][take])
-            mq.append(sent)
+        sl = tuple(slice(int(s), int(s) + int(n)) for s, n in zip(start, shape))
+        total[(slice(None),) + sl] = arr[:, 1:-1, 1:-1, 1:-1]
+        mq = [~interior & _all(ok) & _selected(stencil, q, side, +1) for q in range(ncomp)]
         masks.append(mq)
+        boxes.append((idx, side))
+    # then the ghost images, added in the order of the ghost side d they lie on (OFFSETS):
+    # the order HaloExchange.reverse promises, so float sums can be compared to the bit
+    for d in OFFSETS:
+        for (idx, side), mq, arr in zip(boxes, masks, arrays):
+            on_d = _all([np.broadcast_to(s == int(da), mq[0].shape) for s, da in zip(side, d)])
+            for q in range(ncomp):
+                take = mq[q] & on_d
+                np.add.at(total[q], tuple(i[take] for i in idx), arr[q][take])
     out = []
     for (start, shape), arr, mq in zip(blocks, arrays, masks):
         res = arr.copy()

@@ -187,6 +187,12 @@ def test_self_reverse(periodic, stencil):
     HaloExchange(sub, arr, stencil).reverse()
     want = expected_reverse([(sub.start, sub.shape)], [before], shape, periodic, stencil)[0]
     np.testing.assert_array_equal(arr, want)
+    # floats of many magnitudes: the periodic images are added in ghost-side order (the bits
+    # show the order), the order the MPI messages are added in on more ranks
+    flt = rng.standard_normal(arr.shape) * 10.0 ** rng.uniform(-8, 8, arr.shape)
+    want = expected_reverse([(sub.start, sub.shape)], [flt.copy()], shape, periodic, stencil)[0]
+    HaloExchange(sub, flt, stencil).reverse()
+    np.testing.assert_array_equal(flt, want)
     if all(periodic):
         assert arr.sum() == before.sum()
         if stencil is None:  # independent check: fold the ghost layer onto the opposite faces

@@ -93,6 +93,13 @@ def test_reverse_accumulates_and_conserves(periodic, stencil):
         assert total_after == total_before
         if all(periodic) and stencil is None:  # every ghost had an owner: all mass is inside now
             assert COMM.allreduce(sub.interior(arr).sum()) == total_before
+        # floats of many magnitudes, where the order of the additions shows in the bits: the
+        # images are added in ghost-side order on any decomposition (local or remote alike)
+        arr = rng.standard_normal((19,) + sub.ghosted_shape) * 10.0 ** rng.uniform(-8, 8, (19,) + sub.ghosted_shape)
+        all_before = COMM.allgather(arr.copy())
+        HaloExchange(sub, arr, stencil).reverse()
+        want = expected_reverse(blocks, all_before, SHAPE, periodic, stencil)[COMM.rank]
+        check_all(np.array_equal(arr, want), f"float reverse order dims={dims} periodic={periodic}")
 
 
 @pytest.mark.parametrize("mode", ["vector", "d3q19"])
