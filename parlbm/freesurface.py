@@ -47,6 +47,10 @@ class FreeSurface:
         self.h_phi = HaloExchange(sub, self.phi, tag_offset=300)
         self.h_share = HaloExchange(sub, self.share, tag_offset=400)
         self.h_full = [HaloExchange(sub, fl.copy(p), tag_offset=500) for p in (0, 1)]  # after a restart
+        # With a rheology an interface cell takes the mean tau of its fluid neighbours, ghosts
+        # included: their tau of this step comes from the neighbour (or the periodic image).
+        self.h_tau = (HaloExchange(sub, fl.tau_field.reshape(shape, order="F"), tag_offset=700)
+                      if fl.rheology is not None else None)
         G = fl.G
         # Moments of the outer interior layer, for new interface cells next to the ghost layer.
         self.mom = np.zeros(4 * G)
@@ -143,6 +147,8 @@ class FreeSurface:
         fields = (f["flag"], f["mass"], f["phi"], self.wall_dm, RHO_GAS, *fl.g, self.rho_in)
         kf.interface_exchange(*common, self.joined, *fields)  # before the runs: they pull its gas slots
         fl.collide_runs()
+        if self.h_tau is not None:  # the ghosts' tau of this step, for the interface cells' mean
+            self.h_tau.exchange()
         # after the runs: with a rheology the interface cells take the fluid's tau of this step
         kf.interface_exchange_collide(*common, self.lone, *fields, dst, fl.omp, fl.omm, self.tau_flat, fl.rparams,
                                       model, rh is not None and rh.collision == "trt", clipped)
