@@ -344,18 +344,27 @@ class Granular:
         off = np.einsum("kij,kj->ki", quat_matrix(s.q[par]), sh.off[c] * R[:, None])
         return {"position": s.x[par] + off, "radius": sh.rad[c] * R, "parent": s.id[par].copy()}
 
-    def kinetic_energy(self):
-        """Translational + rotational kinetic energy of the owned particles (J). Local."""
+    def particle_kinetic_energies(self):
+        """Translational + rotational kinetic energy of each owned particle (J). Local."""
         s, n = self.store, self.store.n
         wb = np.einsum("kji,kj->ki", quat_matrix(s.q[:n]), s.w[:n])
-        return float(0.5 * np.sum(s.m[:n] * np.sum(s.v[:n] ** 2, axis=1)) + 0.5 * np.sum(s.inertia[:n] * wb ** 2))
+        return 0.5 * s.m[:n] * np.sum(s.v[:n] ** 2, axis=1) + 0.5 * np.sum(s.inertia[:n] * wb ** 2, axis=1)
+
+    def kinetic_energy(self):
+        """Kinetic energy of the owned particles (J). Local."""
+        return float(np.sum(self.particle_kinetic_energies()))
 
     def diagnostics(self):
-        """Global particle_count, particle_kinetic_energy (J), contact_count. Collective."""
+        """Global particle_count, particle_kinetic_energy (J), contact_count. Collective.
+        The energy is an exact sum over the particles (diagnostics.exact_sum): the same bits
+        on any rank count; the counts are integers."""
+        from parlbm.diagnostics import exact_sum
+
         s, n = self.store, self.store.n
         nc = self._ncont[:n] if self._primed else np.zeros((0, 2), np.int64)
         pp, pw = int(nc[:, 0].sum()), int(nc[:, 1].sum())
-        cnt, ke, pp, pw = _sum(self.comm, np.array([n, self.kinetic_energy(), pp, pw], float))
+        cnt, pp, pw = (int(v) for v in _sum(self.comm, np.array([n, pp, pw], np.int64)))
+        ke = exact_sum(self.comm if self.comm is not None else _Serial(), self.particle_kinetic_energies())
         return {"particle_count": int(cnt), "particle_kinetic_energy": float(ke),
                 "contact_count": int(round(pp / 2 + pw))}
 

@@ -165,7 +165,7 @@ class Run:
         cmean = comm.allreduce(comp) / comm.Get_size()
         self._last_series = (self.sim.step, now, self.compute_seconds)
         row = {"time": self.sim.time, "step": self.sim.step, "fluid_mass": mass,
-               "boundary_mass_in": exact_sum(comm, [self.fluid.boundary_inflow]) * cell_mass, "kinetic_energy": ke,
+               "boundary_mass_in": self.fluid.boundary_inflow_global(comm) * cell_mass, "kinetic_energy": ke,
                "max_velocity": p.velocity_si(umax), "front_position_x": front if math.isfinite(front) else "",
                "tau_clipped_fraction": self.clipped_fraction(), "imbalance": cmax / cmean if cmean > 0 else 1.0,
                "wall_seconds": now - self.sim.wall_start if self.sim.wall_start else 0.0,
@@ -296,8 +296,11 @@ class Run:
         f = self.fluid
         st = {"fluid/f": ("field", f.copy(f.parity)[:, 1:-1, 1:-1, 1:-1])}
         if self.table.has_open_faces():  # the mass budget of scenes with open faces (one row per rank)
+            # the exact fixed-point integer (Fluid.boundary_inflow) as two int64 words
             st["fluid/boundary_inflow"] = ("particles", {"id": np.array([self.comm.Get_rank()]),
-                                                         "inflow": np.array([f.boundary_inflow])})
+                                                         "inflow_hi": np.array([f.boundary_inflow >> 62], np.int64),
+                                                         "inflow_lo": np.array([f.boundary_inflow & (2**62 - 1)],
+                                                                               np.int64)})
         if f.rheology is not None:  # the relaxation times start the next step's Newton iteration
             st["fluid/tau"] = ("field", f.tau_field.reshape(f.shape, order="F")[1:-1, 1:-1, 1:-1])
         if self.fs is not None:  # flags, mass and fill change with the free surface
@@ -312,7 +315,9 @@ class Run:
         f = self.fluid
         f.copy(f.parity)[:, 1:-1, 1:-1, 1:-1] = state["fluid/f"][1]
         if "fluid/boundary_inflow" in state:  # the total goes to rank 0
-            f.boundary_inflow = float(np.sum(state["fluid/boundary_inflow"][1]["inflow"])) if self.comm.Get_rank() == 0 else 0.0
+            rec = state["fluid/boundary_inflow"][1]
+            total = sum((int(h) << 62) + int(lo) for h, lo in zip(rec["inflow_hi"], rec["inflow_lo"]))
+            f.boundary_inflow = total if self.comm.Get_rank() == 0 else 0
         if f.rheology is not None:
             f.tau_field.reshape(f.shape, order="F")[1:-1, 1:-1, 1:-1] = state["fluid/tau"][1]
         if self.fs is not None:
@@ -467,13 +472,24 @@ GRANULAR_SERIES = ["time", "step", "particle_count", "particle_kinetic_energy", 
                    "particles_removed", "imbalance", "wall_seconds"]
 
 
+def unsupported(scene):
+    """Why this build cannot run `scene` (a UserError), or None. `check` and `run` both ask,
+    so they give the same verdict. Not collective."""
+    if scene.fluid is None and not scene.has_particles:
+        return UserError("the scene has neither [fluid] nor [particles]: nothing to simulate")
+    if scene.fluid is not None and scene.has_particles:
+        return UserError("fluid-particle coupling is not available yet: a scene with [fluid] and [particles] "
+                         "cannot run in this build")
+    return None
+
+
 def make_run(scene, comm, out_dir=None, progress=True):
     """The Run for a scene: fluid (with or without free surface) or dry granular. Collective."""
+    refusal = unsupported(scene)
+    if refusal is not None:
+        raise refusal
     if scene.fluid is None:
         return GranularRun(scene, comm, out_dir, progress)
-    if scene.has_particles:
-        raise UserError("fluid-particle coupling is not available yet: a scene with [fluid] and [particles] "
-                        "cannot run in this build")
     return Run(scene, comm, out_dir, progress)
 
 
@@ -509,10 +525,12 @@ def main_run(args) -> int:
         if comm.Get_rank() == 0 and not args.quiet:
             print(f"restarted from {restart.path} at step {restart.step}", flush=True)
     run.watch_stop(stop)
+    # collective: every rank takes part in the sums the banner prints
+    nparticles = run.granular.diagnostics()["particle_count"] if run.fluid is None else 0
     if comm.Get_rank() == 0 and not args.quiet:
         p = run.units
         if run.fluid is None:
-            print(f"parlbm run {scene.name}: dry granular, {run.granular.diagnostics()['particle_count']} particles on "
+            print(f"parlbm run {scene.name}: dry granular, {nparticles} particles on "
                   f"{comm.Get_size()} rank(s), grid {list(run.grid.dims)}, DEM dt = {run.granular.dt:.4g} s, "
                   f"{run.sim.stop_step} steps; output in {out}", flush=True)
         else:
