@@ -218,13 +218,15 @@ class Links:
         self.plane_start = np.searchsorted(self.cell_x, np.arange(self.shape[2] + 1) * self.sz).astype(np.int64)
         self.wet_buf = np.zeros(self.cell_x.size, dtype=np.int64)
 
-    def inflow(self, F, base, G, flag) -> float:
-        """Mass (lattice) the next streaming brings in through open faces (velocity faces with
-        a normal component, pressure, outflow); 0 without them. Local."""
+    def inflow(self, F, base, G, flag) -> int:
+        """Mass the next streaming brings in through open faces (velocity faces with a normal
+        component, pressure, outflow), in units of 2^-kb.INFLOW_EXP lattice mass (an exact
+        integer, see kb.open_link_flux); 0 without them. Local."""
         if self.open.size == 0:
-            return 0.0
-        return kb.open_link_flux(F, base, G, self.sx, self.sy, self.sz, self.x, self.q, self.open,
-                                 flag.ravel(order="K"))
+            return 0
+        hi, lo = kb.open_link_flux(F, base, G, self.sx, self.sy, self.sz, self.x, self.q, self.open,
+                                   flag.ravel(order="K"))
+        return (int(hi) << 26) + int(lo)
 
     def obstacle_forces_global(self, comm, F, base, G, flag):
         """Momentum-exchange force on each obstacle (lattice units), (n obstacles, 3), summed

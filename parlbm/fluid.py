@@ -6,6 +6,8 @@ filled, so moments, forces and snapshots can be read at any time without extra w
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from decomposition.halo import HaloExchange
@@ -42,8 +44,10 @@ class Fluid:
         self.tau = tau
         self.g = tuple(float(v) for v in gravity)
         self.F = np.zeros(2 * Q * self.G, dtype=self.dtype)
-        self.boundary_inflow = 0.0  # lattice mass that came in through open faces (this rank)
-        self.pending_inflow = 0.0
+        # lattice mass that came in through open faces (this rank), an exact integer in units
+        # of 2^-kernels.boundary.INFLOW_EXP (Links.inflow): rank-invariant sums
+        self.boundary_inflow = 0
+        self.pending_inflow = 0
         self.parity = 0
         self.rheology = rheology  # parlbm.rheology.Rheology or None (constant tau)
         prefetch = wants_prefetch(self.F.nbytes * sub.grid.size)
@@ -93,7 +97,8 @@ class Fluid:
 
     def collide_runs(self):
         """Stream-collide the fluid runs from the current copy into the other. Local.
-        Books the mass streamed in through open faces into `boundary_inflow` (this rank)."""
+        Books the mass streamed in through open faces into `boundary_inflow` (this rank,
+        fixed point)."""
         self.boundary_inflow += self.pending_inflow
         k = self.kernels[self.parity]
         if self.rheology is None:
@@ -104,6 +109,11 @@ class Fluid:
             self.clipped[:] = 0
             k(self.F, self.run_start, self.run_len, self.run_chunk, self.tau_field, self.clipped,
               self.rparams, *self.g)
+
+    def boundary_inflow_global(self, comm) -> float:
+        """Lattice mass that came in through open faces on all ranks since the start: an exact
+        integer sum, the same bits on any decomposition. Collective."""
+        return math.ldexp(float(comm.allreduce(self.boundary_inflow)), -kb.INFLOW_EXP)
 
     def step(self):
         """One stream-collide step for this block. Collective (halo exchange)."""

@@ -57,6 +57,8 @@ SCENES = {
     "rheology": (_hb_scene(), ["time.end=0.02", "output.every=0.01"], 100),
     "freesurface": (os.path.join(REPO, "tests", "scenes", "dambreak_small.toml"),
                     ["time.end=0.006", "output.every=0.003"], 60),
+    "open_faces": (os.path.join(REPO, "tests", "scenes", "open_channel.toml"),
+                   ["time.end=0.2", "output.every=0.1"], 100),
 }
 # 400 steps, a snapshot and a series row every 100 steps (so 200 is an output step both ways).
 SETS = ["time.end=0.04", "output.every=0.01"]
@@ -210,6 +212,13 @@ def build(comm, out, sets=SETS, scene=SCENE):
     return Run(load_scene(scene, sets), comm, str(out), progress=False)
 
 
+def _copy(data):
+    """A copy of a registry entry's data: an array, or a dict of columns (kind "particles")."""
+    if isinstance(data, dict):
+        return {c: np.array(v, copy=True) for c, v in data.items()}
+    return np.array(data, copy=True)
+
+
 def restart_in_process(comm, tmp_path, case="fluid", drop=None, monkeypatch=None):
     """Fields after 2N straight steps and after N + checkpoint + restart + N, with the
     state entry `drop` left out of the registry ("*": all of them)."""
@@ -223,7 +232,7 @@ def restart_in_process(comm, tmp_path, case="fluid", drop=None, monkeypatch=None
 
         def load_state(self, st):
             full = orig_state(self)  # the freshly built run's own values for a dropped entry
-            orig_load(self, {k: st.get(k, (kind, np.array(data, copy=True))) for k, (kind, data) in full.items()})
+            orig_load(self, {k: st.get(k, (kind, _copy(data))) for k, (kind, data) in full.items()})
 
         monkeypatch.setattr(Run, "state", state)
         monkeypatch.setattr(Run, "load_state", load_state)
@@ -231,7 +240,9 @@ def restart_in_process(comm, tmp_path, case="fluid", drop=None, monkeypatch=None
     b = build(comm, tmp_path / "b", sets, scene)
     assert read_checkpoint(a.last_checkpoint[1], b) == n
     b.run(n)
-    return ref.fields(), b.fields()
+    # the mass budget too: with open faces, what came in is state that no field shows
+    return ({**ref.fields(), "boundary_mass_in": np.array(ref.diagnostics()["boundary_mass_in"])},
+            {**b.fields(), "boundary_mass_in": np.array(b.diagnostics()["boundary_mass_in"])})
 
 
 @pytest.mark.parametrize("case", list(SCENES))

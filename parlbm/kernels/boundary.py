@@ -79,7 +79,11 @@ def _fill_near(flag, phi, y, own):
     return own if flag[y] == 3 else phi[y]  # a solid neighbour counts as the cell's own fill
 
 
-@numba.njit(inline="always")
+# surface_plane, gas_link_density and gas_link are called at each of the 18 links of the
+# unrolled interface kernels: as plain njit functions numba types and compiles them once and
+# LLVM inlines them (inline="always" copied them 18 times into numba's IR: the interface
+# kernels took 29 s to compile instead of 19; the same bits and speed, measured).
+@numba.njit
 def surface_plane(flag, phi, x, sx, sy, sz, gx, gy, gz):
     """The free surface through interface cell x as a plane, for the gas links' pressure
     (gas_link_density): returns (k, nx, ny, nz, d) with n the unit normal -grad phi (towards
@@ -102,7 +106,7 @@ def surface_plane(flag, phi, x, sx, sy, sz, gx, gy, gz):
     return 3.0 * (gx * nx + gy * ny + gz * nz), nx, ny, nz, d
 
 
-@numba.njit(inline="always")
+@numba.njit
 def gas_link_density(q, rho_gas, k, nx, ny, nz, d):
     """The density a gas link q of an interface cell is reconstructed at. The reconstruction
     imposes it half-way along the link, at -c_q / 2 from the cell centre; the gas pressure
@@ -113,7 +117,7 @@ def gas_link_density(q, rho_gas, k, nx, ny, nz, d):
     return rho_gas * (1.0 + k * (-0.5 * (_C[q, 0] * nx + _C[q, 1] * ny + _C[q, 2] * nz) - d))
 
 
-@numba.njit(inline="always")
+@numba.njit
 def gas_link(q, rho_gas, vx, vy, vz, usq, f_out):
     """The population a gas cell sends along q into an interface cell: f_eq_q + f_eq_qb at the
     gas density and the cell's velocity v (the odd terms cancel) minus f_out = f*_qb(x), the
@@ -360,12 +364,19 @@ def set_equilibrium(F, base, shape, flag, fluid, rho, u):
                     F[base + q * G + n] = _W[q] * r * (1.0 + 3.0 * cu + 4.5 * cu * cu - usq)
 
 
+INFLOW_EXP = 50  # open_link_flux quantises each link's mass to multiples of 2^-50 (lattice density)
+
+
 @numba.njit(cache=True)
 def open_link_flux(F, base, G, sx, sy, sz, link_x, link_q, open_links, flag):
     """Mass that the next streaming brings in through the listed (open-face) links: the sum of
-    f_q(y) - f*_qb(x) (what enters from the face minus what leaves into it). Reads F copy
-    `base` after fill_links, flag. Serial, in list order (deterministic on one rank)."""
-    tot = 0.0
+    f_q(y) - f*_qb(x) (what enters from the face minus what leaves into it), as a fixed-point
+    integer in units of 2^-INFLOW_EXP, returned as (hi, lo) with the sum hi 2^26 + lo. Integer
+    sums are exact in any order, so the total over ranks and steps does not depend on the
+    decomposition. Reads F copy `base` after fill_links, flag. Serial."""
+    hi = np.int64(0)
+    lo = np.int64(0)
+    scale = 2.0 ** INFLOW_EXP
     for t in range(open_links.shape[0]):
         l = open_links[t]
         x = link_x[l]
@@ -373,5 +384,8 @@ def open_link_flux(F, base, G, sx, sy, sz, link_x, link_q, open_links, flag):
             continue
         q = link_q[l]
         y = x - (_C[q, 0] * sx + _C[q, 1] * sy + _C[q, 2] * sz)
-        tot += F[base + q * G + y] - F[base + _OPP[q] * G + x]
-    return tot
+        v = np.int64(np.rint((F[base + q * G + y] - F[base + _OPP[q] * G + x]) * scale))
+        h = v >> 26
+        hi += h
+        lo += v - (h << 26)
+    return hi, lo
