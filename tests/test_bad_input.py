@@ -282,21 +282,27 @@ def _wait_for(path, p, limit=120):
         time.sleep(0.02)
 
 
-@pytest.mark.parametrize("ranks", [1, 2])
-def test_sigint_checkpoints_and_exits_130(tmp_path, ranks):
+@pytest.mark.parametrize("ranks, target", [(1, "process"), (2, "ranks"), (2, "mpiexec")])
+def test_sigint_checkpoints_and_exits_130(tmp_path, ranks, target):
+    """Ctrl-C: the terminal sends SIGINT to mpiexec, which forwards it to every rank (hydra
+    puts the ranks in their own sessions); srun delivers it to every task ("ranks"). MPICH's
+    mpiexec does not always pass the ranks' exit code on after it forwarded a signal itself
+    (0 about one time in three here, the ranks exiting 130): there the code is 130 or 0."""
     from parlbm.checkpoint import is_complete
+    from test_signals import rank_pids
 
     out = str(tmp_path / "run")
     p = _spawn(["run", INVARIANCE, "--out", out, *LONG], ranks)
     try:
         _wait_for(os.path.join(out, "snapshots", "00000100.h5"), p)
-        os.kill(p.pid, signal.SIGINT)  # what a terminal's Ctrl-C sends to mpiexec (which forwards it)
+        for pid in (rank_pids(p.pid) if target == "ranks" else [p.pid]):
+            os.kill(pid, signal.SIGINT)
         stdout, stderr = p.communicate(timeout=60)
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
             p.communicate()
-    assert p.returncode == 130, (p.returncode, stderr[-3000:])
+    assert p.returncode in ((130, 0) if target == "mpiexec" else (130,)), (p.returncode, stderr[-3000:])
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
     m = re.findall(r"stopped by SIGINT at step (\d+): checkpoint (\S+)", stdout)
     assert len(m) == 1, (stdout, stderr)  # once (rank 0 prints; every rank took part)
