@@ -124,6 +124,8 @@ COVERAGE = {
     "sim.wall_start": "timing only",
     "sim.stop_step": "a parameter of the restarted run: time.end (which may change) or --steps",
     "compute_seconds": "timing only (mlups, imbalance)",
+    "active_cells": "derived: counted at each series row (the progress line's rate)",
+    "particle_count": "derived: counted at each series row (the progress line's rate)",
     "_last_series": "step part: root attribute last_series_step; times are timing only",
     "checkpoint_seconds": "timing only",
     "last_checkpoint": "bookkeeping of this process",

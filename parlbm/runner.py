@@ -78,8 +78,8 @@ class Run:
             self.fluid.initialise(rho=self._hydrostatic_rho())
         self.active_cells = int(comm.allreduce(self._active_cells()))
         self.compute_seconds = 0.0
-        self.sim = Simulation(comm, p.dt, self._advance, p.steps, cells=self._local_active_cells_estimate,
-                              progress=progress)
+        self.sim = Simulation(comm, p.dt, self._advance, p.steps, cells=lambda: self.active_cells,
+                              progress=progress, before_first=self._compile_notice)
         self._last_series = (0, _time.perf_counter(), 0.0)
         if out_dir is not None:
             self._setup_output()
@@ -99,10 +99,36 @@ class Run:
             phi = phi + 3.0 * g[a] * x.reshape(shape)
         return np.exp(phi) * np.ones(self.sub.ghosted_shape)
 
-    def _local_active_cells_estimate(self):
-        """Active cells of the whole run, estimated from this rank (for the progress line on
-        rank 0, which cannot call a collective there): this rank's count times the ranks."""
-        return self._active_cells() * self.comm.Get_size()
+    def _kernels(self):
+        """(shape-specific generated kernels, shape-independent kernels) this run calls, for
+        the compile notice."""
+        from parlbm.kernels import boundary as kb
+
+        static = [kb.fill_links, kb.pull_moments]
+        if self.fs is not None:
+            from parlbm.kernels import freesurface as kf
+
+            static += [kf.interface_exchange_collide, kf.interface_exchange, kf.runs_and_interface]
+        return list(self.fluid.kernels), static
+
+    def _compile_notice(self):
+        """Rank 0, before the first step: say what the first step compiles (numba, on a cold
+        kernel cache) and return what prints its time after that step; None when all is cached."""
+        from parlbm.kernels.codegen import _cache_dir, on_disk
+
+        generated, static = self._kernels()
+        cold_static = not all(on_disk(k) for k in static)
+        cold_shape = not all(on_disk(k) for k in generated)
+        if not (cold_static or cold_shape):
+            return None
+        what = []
+        if cold_static:
+            what.append("the solver's kernels (first run after installation; tools/setup.sh compiles them ahead)")
+        if cold_shape:
+            shape = " x ".join(str(int(n)) for n in self.sub.shape)
+            what.append(f"the kernels of block {shape} (first run of this block shape, cached in {_cache_dir()})")
+        print("compiling " + " and ".join(what) + " ...", flush=True)
+        return lambda seconds: print(f"kernels compiled and first step done in {seconds:.1f} s", flush=True)
 
     def _active_cells(self):
         return self.fluid.fluid_cells + (len(self.fs.icells) if self.fs else 0)
@@ -169,7 +195,7 @@ class Run:
                "max_velocity": p.velocity_si(umax), "front_position_x": front if math.isfinite(front) else "",
                "tau_clipped_fraction": self.clipped_fraction(), "imbalance": cmax / cmean if cmean > 0 else 1.0,
                "wall_seconds": now - self.sim.wall_start if self.sim.wall_start else 0.0,
-               "mlups": steps * comm.allreduce(self._active_cells()) / wall / 1e6 if steps else 0.0,
+               "mlups": steps * self._count_active_cells() / wall / 1e6 if steps else 0.0,
                "particle_count": 0}
         forces = self.fluid.obstacle_forces_global(comm)
         for o, obst in enumerate(self.scene.obstacles):
@@ -177,6 +203,11 @@ class Run:
             for a, ax in enumerate("xyz"):
                 row[f"obstacle.{obst.name}.force_{ax}"] = float(fo[a])
         return row
+
+    def _count_active_cells(self):
+        """Active cells of the whole run now; kept for the progress line. Collective."""
+        self.active_cells = int(self.comm.allreduce(self._active_cells()))
+        return self.active_cells
 
     def clipped_fraction(self):
         """Fraction of the active cells whose relaxation time was clipped in the last step. Collective."""
@@ -400,10 +431,17 @@ class GranularRun(Run):
         self.compute_seconds = 0.0
         self.active_cells = 0
         steps = max(1, math.ceil(scene.time.end / g.dt - 1e-9))
-        self.sim = Simulation(comm, g.dt, self._advance, steps, cells=0, progress=progress)
+        self.particle_count = g.diagnostics()["particle_count"]  # updated at each series row
+        self.sim = Simulation(comm, g.dt, self._advance, steps, cells=lambda: self.particle_count,
+                              progress=progress, unit="particle-steps/s", before_first=self._compile_notice)
         self._last_series = (0, _time.perf_counter(), 0.0)
         if out_dir is not None:
             self._setup_output()
+
+    def _kernels(self):
+        from parlbm.kernels import dem as K
+
+        return [], [K.gear_predict, K.gear_correct]
 
     def _advance(self):
         t = _time.perf_counter()
@@ -426,6 +464,7 @@ class GranularRun(Run):
         row = {"time": self.sim.time, "step": self.sim.step, "imbalance": cmax / cmean if cmean > 0 else 1.0,
                "wall_seconds": now - self.sim.wall_start if self.sim.wall_start else 0.0}
         row.update(self.granular.diagnostics())
+        self.particle_count = row["particle_count"]
         row["particles_removed"] = self.granular.particles_removed()
         forces = self.granular.obstacle_forces()  # N, the grains' force on each obstacle
         for o, obst in zip(forces, self.scene.obstacles):
@@ -526,7 +565,7 @@ def main_run(args) -> int:
             print(f"restarted from {restart.path} at step {restart.step}", flush=True)
     run.watch_stop(stop)
     # collective: every rank takes part in the sums the banner prints
-    nparticles = run.granular.diagnostics()["particle_count"] if run.fluid is None else 0
+    nparticles = run.particle_count if run.fluid is None else 0
     if comm.Get_rank() == 0 and not args.quiet:
         p = run.units
         if run.fluid is None:

@@ -59,13 +59,20 @@ class Simulation:
     """
 
     def __init__(self, comm, dt: float, advance, stop_step: int, step: int = 0, cells: int = 0,
-                 progress: bool = True, progress_every: float = 10.0):
+                 progress: bool = True, progress_every: float = 10.0, unit: str = "MLUPS", before_first=None):
         self.comm, self.dt, self.advance = comm, dt, advance
         self.stop_step, self.step = stop_step, step
-        self.cells = cells  # active cells per step (a number, or a callable), for MLUPS
+        # work per step for the rate on the progress line (a number, or a callable that rank 0
+        # can call alone): active cells (unit "MLUPS") or particles ("particle-steps/s")
+        self.cells = cells
+        self.unit = unit
         self.callbacks: list[tuple[Schedule, object]] = []
         self.progress = progress and comm.Get_rank() == 0
-        self.progress_every = progress_every
+        self.progress_every = progress_every  # wall seconds between progress lines, at most
+        self.progress_fraction = 0.05  # and a line at least every 5% of the steps of this run
+        # called on rank 0 before the first step when it prints progress; returns a callable
+        # run after the first step (the kernels' compile message and its time), or None
+        self.before_first = before_first
         self.wall_start = None
 
     @property
@@ -82,12 +89,18 @@ class Simulation:
         return [fn for (s, fn), f in zip(self.callbacks, flags) if f]
 
     def run(self):
-        """Step until stop_step, running due callbacks after each step. Collective."""
+        """Step until stop_step, running due callbacks after each step. Collective.
+
+        Rank 0 prints a progress line after the first step, then at least every
+        `progress_every` wall seconds and every 5% of the steps, and at the last step. The rate
+        and the ETA leave the first step out (it compiles the kernels on a first run)."""
         for s, _ in self.callbacks:
             s.reset(self)
         self.wall_start = t0 = _time.perf_counter()
         start_step = self.step
-        last_print = t0
+        every = max(1, math.ceil(self.progress_fraction * (self.stop_step - start_step)))
+        after_first = self.before_first() if (self.progress and self.before_first) else None
+        last_print, t1 = t0, None
         while self.step < self.stop_step:
             self.advance()
             self.step += 1
@@ -95,16 +108,31 @@ class Simulation:
                 fn(self)
             if self.progress:
                 now = _time.perf_counter()
-                if now - last_print >= self.progress_every or self.step == self.stop_step:
+                done = self.step - start_step
+                if t1 is None:
+                    t1 = now
+                    if after_first is not None:
+                        after_first(now - t0)
+                if (done == 1 or now - last_print >= self.progress_every or done % every == 0
+                        or self.step == self.stop_step):
                     last_print = now
-                    done = self.step - start_step
-                    rate = done / (now - t0)
-                    cells = self.cells() if callable(self.cells) else self.cells
-                    mlups = rate * cells / 1e6
-                    eta = (self.stop_step - self.step) / rate if rate > 0 else float("inf")
-                    print(f"step {self.step}/{self.stop_step}  t = {self.time:.4g} s  "
-                          f"{mlups:.1f} MLUPS  ETA {_fmt_eta(eta)}", file=sys.stdout, flush=True)
+                    self._print_progress(done, now, t0, t1)
         return self
+
+    def _print_progress(self, done, now, t0, t1):
+        # the rate of the steps after the first (which may have compiled the kernels)
+        n, dt = (done - 1, now - t1) if done > 1 else (done, now - t0)
+        rate = n / dt if dt > 0 else 0.0
+        work = self.cells() if callable(self.cells) else self.cells
+        if self.unit == "MLUPS":
+            speed = f"{rate * work / 1e6:.3g} MLUPS"
+        else:
+            speed = f"{rate * work:.3g} {self.unit}"
+        eta = (self.stop_step - self.step) / rate if rate > 0 and done > 1 else float("inf")
+        if self.step == self.stop_step:
+            eta = 0.0
+        print(f"step {self.step}/{self.stop_step}  t = {self.time:.4g} s  {speed}  ETA {_fmt_eta(eta)}",
+              file=sys.stdout, flush=True)
 
 
 def _fmt_eta(s: float) -> str:

@@ -72,3 +72,35 @@ def test_instability_stops_with_cell_and_values(tmp_path):
     line = [x for x in p.stderr.splitlines() if "instability" in x][0]
     assert line.startswith("instability at step 700 (t = 0.07 s): cell (0, 0, 0) at (0.0005, 0.0005, 0.0005) m")
     assert "|u| = 0.4203 (lattice; limit 0.4)" in line  # g dt = 0.006 per step: 0.42 at step 700
+
+
+def test_progress_lines_first_step_every_5_percent_and_wall_time(capsys):
+    """A line after the first step, every 5% of the steps, every progress_every wall seconds
+    and at the end; the compile hook runs once, before the first step, and its follow-up gets
+    the first step's time; the ETA leaves the first step out (it compiles the kernels)."""
+    import time
+
+    calls = []
+
+    def before():
+        calls.append("before")
+        return lambda seconds: calls.append(("after", seconds))
+
+    def advance():
+        time.sleep(0.2 if not calls[1:] else 0.0)  # a slow first step (a compile)
+
+    sim = Simulation(FakeComm(), dt=0.1, advance=advance, stop_step=200, cells=1000, before_first=before)
+    sim.run()
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("step ")]
+    steps = [int(ln.split()[1].split("/")[0]) for ln in lines]
+    assert steps == [1] + list(range(10, 201, 10))
+    assert calls[0] == "before" and calls[1][0] == "after" and calls[1][1] >= 0.2 and len(calls) == 2
+    assert "ETA ?" in lines[0] and "MLUPS" in lines[0]
+    assert lines[-1].endswith("ETA 0m00s")
+    # wall-time lines: steps of 0.01 s and progress_every = 0.025 s give a line every 3 steps,
+    # more than the 20 lines of the 5% rule
+    sim = Simulation(FakeComm(), dt=0.1, advance=lambda: time.sleep(0.01), stop_step=100, cells=10,
+                     progress_every=0.025, unit="particle-steps/s")
+    sim.run()
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("step ")]
+    assert len(lines) > 30 and "particle-steps/s" in lines[-1]

@@ -37,6 +37,15 @@ def _cache_dir() -> str:
     return d
 
 
+def on_disk(dispatcher) -> bool:
+    """Whether numba's on-disk cache holds a compiled version of `dispatcher` (an njit
+    function with cache=True): its index file exists. True when that cannot be told."""
+    try:
+        return os.path.exists(dispatcher._cache._cache_file._index_path)
+    except AttributeError:  # another numba's layout: assume compiled (only a message depends on it)
+        return True
+
+
 def cell_strides(shape) -> tuple[int, int, int]:
     """Flat-index strides (in cells) of i, j, k in a ghosted block: x fastest."""
     nx, ny, _ = (int(v) for v in shape)
