@@ -44,6 +44,7 @@ def serial_reference(comm, scene, steps):
         g = Granular(scene, MPI.COMM_SELF)
         g.run(steps)
         ref = gather_sorted(MPI.COMM_SELF, g)
+        ref[1]["contact_count"] = g.diagnostics()["contact_count"]
     req = comm.Ibarrier()
     while not req.Test():
         time.sleep(0.02)
@@ -73,10 +74,11 @@ def test_settling_bed_identical_on_any_rank_count(grid, bed_reference):
     ref_ids, ref = bed_reference
     assert np.array_equal(ids, ref_ids)
     err = np.abs(got["x"] - ref["x"]).max()
-    assert err <= 1e-12, f"positions differ from 1 rank by {err:g} m"
-    assert np.abs(got["v"] - ref["v"]).max() <= 1e-9
+    assert np.array_equal(got["x"], ref["x"]), f"positions differ from 1 rank by {err:g} m"
+    assert np.array_equal(got["v"], ref["v"])
     d = g.diagnostics()
     assert d["particle_count"] == 2000 and d["contact_count"] > 1000
+    assert d["contact_count"] == ref["contact_count"]
 
 
 def test_clumps_straddling_faces_identical_on_any_rank_count():
@@ -87,8 +89,10 @@ def test_clumps_straddling_faces_identical_on_any_rank_count():
     ids, got = gather_sorted(comm, g)
     ref_ids, ref = serial_reference(comm, clump_bed(), steps)
     assert np.array_equal(ids, ref_ids)
-    assert np.abs(got["x"] - ref["x"]).max() <= 1e-12
-    assert np.abs(got["q"] - ref["q"]).max() <= 1e-10
+    assert np.array_equal(got["x"], ref["x"])
+    assert np.array_equal(got["q"], ref["q"])
+    assert np.array_equal(got["v"], ref["v"]) and np.array_equal(got["w"], ref["w"])
+    assert g.diagnostics()["contact_count"] == ref["contact_count"]
     # clumps did touch across a rank boundary: some owned clumps had ghost partners
     comps = g.snapshot_components()
     assert len(comps["parent"]) == 4 * g.store.n
@@ -149,4 +153,4 @@ def test_outflow_face_removes_particles_on_any_rank_count():
     assert np.all(np.diff(counts) <= 0)
     assert g.particles_removed() == g.n_global - len(ref_ids)
     assert np.array_equal(ids, ref_ids)
-    assert np.abs(got["x"] - ref_x["x"]).max() <= 1e-12
+    assert np.array_equal(got["x"], ref_x["x"])

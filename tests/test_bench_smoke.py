@@ -1,0 +1,51 @@
+"""The benchmarks that the README's tables come from still run and give sane output:
+`parlbm bench --quick` (fluid MLUPS) and `parlbm.bench_dem` (DEM particle-steps per second),
+on small sizes. Speed itself is measured by the benchmarks, never asserted here."""
+import json
+import math
+import subprocess
+import sys
+
+from mpirun import REPO
+
+
+def run(args, timeout=300):
+    p = subprocess.run([sys.executable, "-m", *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    return p
+
+
+def positive(x):
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def test_bench_quick_output_is_sane(tmp_path):
+    out = tmp_path / "bench.json"
+    p = run(["parlbm", "bench", "--quick", "--json", str(out)])
+    d = json.loads(out.read_text())
+    assert set(d) >= {"machine", "cases", "bandwidth_gbs", "summary"}
+    assert d["machine"]["cores"] >= 1
+    assert d["bandwidth_gbs"] and all(positive(v) for v in d["bandwidth_gbs"].values())
+    names = {c["case"] for c in d["cases"]}
+    assert {"periodic", "walled", "tank3d", "dambreak3d"} <= names
+    for c in d["cases"]:
+        for key in ("mlups", "seconds_per_step", "active_cells", "bytes_per_cell", "roofline_fraction"):
+            assert positive(c[key]), (c["case"], key, c[key])
+        assert c["ranks"] >= 1 and c["threads"] >= 1
+        assert c["roofline_fraction"] < 2  # a fraction of the measured bandwidth's limit
+    assert d["summary"] and all(positive(v) for v in d["summary"].values())
+    assert "MLUPS" in p.stdout and "periodic" in p.stdout
+
+
+def test_bench_dem_output_is_sane(tmp_path):
+    out = tmp_path / "dem.json"
+    run(["parlbm.bench_dem", "--sizes", "400", "--steps", "5", "--ranks", "1", "2", "--out", str(out)])
+    d = json.loads(out.read_text())
+    assert d["benchmark"] == "dem" and len(d["results"]) == 2
+    for r in d["results"]:
+        assert r["particles"] >= 400 * 0.9
+        assert positive(r["particle_steps_per_second"]) and positive(r["particle_steps_per_cpu_second"])
+        shares = r["share"]
+        assert set(shares) >= {"neighbour", "forces", "integration", "communication"}
+        assert all(0 <= v <= 1 for v in shares.values()) and abs(sum(shares.values()) - 1) < 0.05
+    assert [r["ranks"] for r in d["results"]] == [1, 2]
