@@ -88,8 +88,11 @@ def field_slice(run_dir, name, plane, step=None):
         sel = [slice(None)] * 3
         sel[axis] = idx
         a = dset[tuple(sel)]
+        flag = f["fields"]["flag"][tuple(sel)] if name not in ("flag", "fill") and "flag" in f["fields"] else None
     if a.ndim == 3:  # vector field: magnitude
         a = np.sqrt((a.astype(float) ** 2).sum(axis=-1))
+    if flag is not None:  # only liquid cells (fluid, interface) have a value: the rest is left blank
+        a = np.where((flag == 1) | (flag == 2), a.astype(float), np.nan)
     others = [i for i in range(3) if i != axis]
     extent = [origin[others[0]], origin[others[0]] + a.shape[0] * dx,
               origin[others[1]], origin[others[1]] + a.shape[1] * dx]
@@ -104,6 +107,18 @@ FIELD_UNITS = {"fill": "-", "flag": "0 gas, 1 fluid, 2 interface, 3 solid, 4 par
 # fixed range keep it.
 PERCENTILES = (1.0, 99.0)
 FIXED_RANGES = {"fill": (0.0, 1.0), "flag": (0.0, 4.0)}
+
+
+SERIES_UNITS = {"time": "s", "fluid_mass": "kg", "boundary_mass_in": "kg", "kinetic_energy": "J",
+                "max_velocity": "m/s", "front_position_x": "m", "wall_seconds": "s", "mlups": "MLUPS",
+                "particle_kinetic_energy": "J"}
+
+
+def series_unit(column) -> str:
+    """SI unit of a series.csv column ("" for counts and ratios)."""
+    if column.startswith("obstacle.") and ".force_" in column:
+        return "N"
+    return SERIES_UNITS.get(column, "")
 
 
 def color_range(a, field):
@@ -149,14 +164,16 @@ def plot(run_dir, out, series=None, field=None, plane=None, step=None):
         for ax, c in zip(axes, columns):
             ax.plot(t, cols[c], marker=".", lw=1)
             ax.set_xlabel("time (s)")
-            ax.set_ylabel(c)
+            ax.set_ylabel(f"{c} ({series_unit(c)})" if series_unit(c) else c)
             ax.grid(alpha=0.3)
     if sl:
         a, extent, labels, s, t = sl
         ax = axes[-1]
         a = np.asarray(a, dtype=float)
         vmin, vmax, how = color_range(a, field)
-        im = ax.imshow(a.T, origin="lower", extent=extent, aspect="auto", cmap="viridis", vmin=vmin, vmax=vmax,
+        cmap = plt.get_cmap("viridis").copy()
+        cmap.set_bad("0.85")  # cells without liquid (gas, solid): light grey
+        im = ax.imshow(a.T, origin="lower", extent=extent, aspect="auto", cmap=cmap, vmin=vmin, vmax=vmax,
                        interpolation="nearest")
         label = field + (" magnitude" if field == "velocity" else "") + f" ({FIELD_UNITS.get(field, '-')})"
         fig.colorbar(im, ax=ax, label=f"{label}\n{how}", extend="both" if how.startswith("1st") else "neither")

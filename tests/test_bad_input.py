@@ -401,7 +401,7 @@ def test_field_slice_fills_the_figure_with_units_and_robust_colours(tmp_path):
 
     a = field_slice(out, "velocity", "y=0.012")[0]
     lo, hi, how = color_range(a, "velocity")
-    assert how.startswith("1st-99th percentile") and hi < a.max()  # the lid's corner cells saturate
+    assert how.startswith("1st-99th percentile") and hi < np.nanmax(a)  # the lid's corner cells saturate
     from parlbm.plot import FIELD_UNITS
 
     assert FIELD_UNITS["velocity"] == "m/s"
