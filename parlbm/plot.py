@@ -55,8 +55,10 @@ def read_columns(run_dir, columns):
     return t, {c: np.array([num(r[c]) for r in rows]) for c in columns}
 
 
-def field_slice(run_dir, name, plane, step=None):
-    """(2-D array, extent, axis labels, step, time) of field `name` on the plane "AXIS=VALUE"."""
+def field_slice(run_dir, name, plane, step=None, liquid_only=False):
+    """(2-D array, extent, axis labels, step, time) of field `name` on the plane "AXIS=VALUE".
+    liquid_only: cells that are not liquid (flag gas, solid, particle) become NaN (fields other
+    than fill and flag, where the snapshot has the flag field)."""
     import h5py
 
     d = Path(run_dir) / "snapshots"
@@ -88,7 +90,8 @@ def field_slice(run_dir, name, plane, step=None):
         sel = [slice(None)] * 3
         sel[axis] = idx
         a = dset[tuple(sel)]
-        flag = f["fields"]["flag"][tuple(sel)] if name not in ("flag", "fill") and "flag" in f["fields"] else None
+        flag = f["fields"]["flag"][tuple(sel)] if liquid_only and name not in ("flag", "fill") \
+            and "flag" in f["fields"] else None
     if a.ndim == 3:  # vector field: magnitude
         a = np.sqrt((a.astype(float) ** 2).sum(axis=-1))
     if flag is not None:  # only liquid cells (fluid, interface) have a value: the rest is left blank
@@ -147,7 +150,7 @@ def plot(run_dir, out, series=None, field=None, plane=None, step=None):
     if field and not plane:
         raise UserError("plot: --field needs --slice AXIS=VALUE (e.g. z=0.01)")
     data = read_columns(run_dir, columns) if columns else None
-    sl = field_slice(run_dir, field, plane, step) if field else None
+    sl = field_slice(run_dir, field, plane, step, liquid_only=True) if field else None
     plt = _matplotlib()
     panels = len(columns) + (1 if sl else 0)
     heights = [2.6] * len(columns)

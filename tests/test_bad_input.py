@@ -399,7 +399,7 @@ def test_field_slice_fills_the_figure_with_units_and_robust_colours(tmp_path):
     assert ink[h // 4: 3 * h // 4, w // 8: w // 2].mean() > 0.5
     from parlbm.plot import color_range, field_slice
 
-    a = field_slice(out, "velocity", "y=0.012")[0]
+    a = field_slice(out, "velocity", "y=0.012", liquid_only=True)[0]
     lo, hi, how = color_range(a, "velocity")
     assert how.startswith("1st-99th percentile") and hi < np.nanmax(a)  # the lid's corner cells saturate
     from parlbm.plot import FIELD_UNITS
