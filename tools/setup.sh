@@ -3,7 +3,8 @@
 #   1. system MPICH and parallel HDF5 (apt, as root; otherwise prints the apt-get line and stops)
 #   2. .venv/ at the repository root with mpi4py built on that MPICH and h5py built on
 #      parallel HDF5 (checked: h5py.get_config().mpi must be True)
-#   3. built wheels cached in ~/.cache/parlbm/wheels so the next set-up compiles nothing.
+#   3. built wheels cached in ~/.cache/parlbm/wheels so the next set-up compiles nothing;
+#   4. the solver's numba kernels compiled into numba's cache (python -m parlbm.warmup).
 # A second call on a set-up machine returns in about a second (stamp file in .venv).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -84,5 +85,9 @@ if "MPICH" not in lib:
     raise SystemExit(f"[setup] mpi4py is not built on MPICH: {lib}")
 print(f"[setup] ok: {lib.strip()}, HDF5 {h5py.version.hdf5_version} (mpi), h5py {h5py.__version__}")
 PYEOF
+# 4. Compile the solver's numba kernels into numba's on-disk cache, so that the first run does
+#    not spend about 40 s compiling them (parlbm/warmup.py; a failure here is not fatal: runs
+#    compile what they need on first use).
+"$VPY" -m parlbm.warmup || say "kernel warm-up failed; the first run will compile its kernels"
 echo "$want_stamp" > "$STAMP"
 say "done in $(( $(date +%s) - t0 )) s"

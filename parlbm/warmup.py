@@ -1,0 +1,71 @@
+"""`python -m parlbm.warmup`: compile the solver's numba kernels ahead of the first run.
+
+numba compiles a kernel the first time it is called and keeps it in its on-disk cache
+(`parlbm/kernels/__pycache__` for the solver's kernels, `~/.cache/parlbm/kernels` for those
+generated per block shape). On a fresh installation the first free-surface run would spend
+about 40 s compiling before its first step. tools/setup.sh runs this once: a few steps of
+small scenes that between them call every kernel (fluid, walls, open faces, obstacles, free
+surface, rheology, DEM spheres and clumps, output and checkpoints), in two processes at
+once on a machine with two cores or more. A run afterwards compiles only the stream-collide
+kernels of its own block shape (a few seconds, once per shape).
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Two groups of about equal compile time (the free-surface kernels are the largest).
+GROUPS = (
+    ["jobs/scenes/dam_break.toml", "jobs/scenes/slump.toml"],
+    ["tests/scenes/open_channel.toml", "tests/scenes/invariance.toml", "jobs/scenes/demo_channel.toml",
+     "jobs/scenes/granular_tetra_barrier.toml", "jobs/scenes/granular_settling.toml"],
+)
+
+
+def _run_group(scenes, workdir, threads):
+    """Start one process that runs each scene for 2 steps in turn (a shell loop)."""
+    cmds = []
+    for k, scene in enumerate(scenes):
+        path = os.path.join(ROOT, scene)
+        if not os.path.exists(path):
+            continue
+        out = os.path.join(workdir, f"{os.path.basename(scene)[:-5]}_{k}")
+        cmds.append([sys.executable, "-m", "parlbm", "run", path, "--out", out, "--steps", "2", "--quiet"])
+    env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
+    script = " && ".join(" ".join(_quote(a) for a in c) for c in cmds) or "true"
+    return subprocess.Popen(["bash", "-c", script], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _quote(s: str) -> str:
+    return "'" + s.replace("'", "'\\''") + "'"
+
+
+def main(argv=None) -> int:
+    t0 = time.perf_counter()
+    cores = os.cpu_count() or 1
+    parallel = cores >= 2
+    with tempfile.TemporaryDirectory(prefix="parlbm-warmup-") as work:
+        if parallel:
+            procs = [_run_group(g, work, max(1, cores // len(GROUPS))) for g in GROUPS]
+        else:
+            procs = [_run_group([s for g in GROUPS for s in g], work, 1)]
+        failed = []
+        for p in procs:
+            out, _ = p.communicate()
+            if p.returncode != 0:
+                failed.append(out[-3000:])
+    if failed:
+        print("[warmup] compiling the kernels ahead failed (runs will compile them on first use):\n"
+              + "\n".join(failed), file=sys.stderr, flush=True)
+        return 1
+    print(f"[warmup] kernels compiled into numba's cache in {time.perf_counter() - t0:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
