@@ -960,9 +960,22 @@ def _overlaps(scene, cx, cr, owner):
     from parlbm.contacts import walls
 
     out = []
-    a, b = _pairs(cx, cr, owner)
+    # periodic axes: images (shifted by +L) of the components near the low face, so that a
+    # pair across the boundary is seen once (as component, image)
+    px, src = cx, np.arange(len(cr))
+    reach = 2.0 * float(cr.max()) if len(cr) else 0.0
+    for ax in range(3):
+        if scene.domain.periodic[ax]:
+            near = px[:, ax] < reach
+            img = px[near].copy()
+            img[:, ax] += scene.domain.size[ax]
+            px, src = np.vstack([px, img]), np.concatenate([src, src[near]])
+    a, b = _pairs(px, cr[src], owner[src])
+    keep = (a < len(cr)) | (b < len(cr))  # not two images of one pair seen inside the domain
+    a, b = a[keep], b[keep]
     if len(a):
-        v = cx[b] - cx[a]
+        v = px[b] - px[a]
+        a, b = src[a], src[b]
         d = np.linalg.norm(v, axis=1)
         depth = cr[a] + cr[b] - d
         bad = depth > OVERLAP_TOLERANCE * np.minimum(cr[a], cr[b])
@@ -1082,7 +1095,10 @@ def check_placement(scene):
                 "scene error: particles.relax_overlaps = true: cannot move "
                 + _describe_overlap(scene, stuck, allp, owner)
                 + " (only spheres are moved, and group particles only when every group is of spheres)"))
-        allp["x"] = np.clip(allp["x"] + move, lo, hi)
+        x = allp["x"] + move
+        for ax in range(3):  # periodic axes wrap, the others stay inside the box
+            x[:, ax] = np.mod(x[:, ax], hi[ax]) if scene.domain.periodic[ax] else np.clip(x[:, ax], lo[ax], hi[ax])
+        allp["x"] = x
         cx, cr, owner = _components(allp, shapes)
         found = _overlaps(scene, cx, cr, owner)
         if not found:

@@ -190,6 +190,22 @@ def test_bad_placement_refused(granular, sets, needles):
     assert one_line(cli(["run", granular, "--out", "/tmp/parlbm-never-written-3", *args]), 2) == line
 
 
+def test_overlap_across_a_periodic_boundary(tmp_path):
+    text = GRANULAR.replace("periodic = [false, false, false]", "periodic = [true, false, false]")
+    text = text.replace('x_min = "no_slip"\nx_max = "no_slip"\n', "")
+    text = text.replace("[[obstacle]]", "[[obstacle_unused]]").split("[[obstacle_unused]]")[0] + \
+        "[particles]" + text.split("[particles]")[1]
+    path = tmp_path / "periodic.toml"
+    path.write_text(text)
+    sets = ["--set", "particles.particle[0].position=[0.001, 0.02, 0.02]",
+            "--set", "particles.particle[1].position=[0.039, 0.02, 0.02]"]
+    one_line(cli(["check", str(path), *sets]), 2, "id 1 (particles.particle[1]) at (0.039, 0.02, 0.02) m and id 0",
+             "overlap by 0.002 m")
+    p = cli(["run", str(path), "--out", str(tmp_path / "run"), "--steps", "5", *sets,
+             "--set", "particles.relax_overlaps=true"])
+    assert p.returncode == 0 and "2 particle(s) moved apart" in p.stdout, p.stderr
+
+
 def test_touching_particles_are_accepted(granular):
     p = cli(["check", granular, "--set", "particles.particle[1].position=[0.024, 0.02, 0.02]"])
     assert p.returncode == 0, p.stderr
