@@ -319,9 +319,10 @@ def assess(params: LatticeParams, scene) -> list[Verdict]:
 
 # --------------------------------------------------------------------------- memory per rank
 
-# Resident memory of one rank before any array of the run: interpreter, numpy, numba and its
-# compiled kernels, mpi4py/MPICH, h5py/HDF5 (measured: 180-260 MB RSS of `parlbm run` on a
-# scene of a few thousand cells here).
+# Resident memory of one rank besides the run's arrays: interpreter, numpy, numba and its
+# compiled kernels, mpi4py/MPICH, h5py/HDF5. Measured here (max RSS of a 20-step `parlbm run`,
+# 1 rank): tests/scenes/invariance.toml 236 MB (estimate 259 MB with this), jobs/scenes/
+# dam_break.toml 309 MB (estimate 333 MB).
 BASE_BYTES = 250_000_000
 # Particle records per owned particle (ParticleStore: the record of ~1.4 kB with 24 contact
 # slots, the second contact table, the step's contact scratch, ghost copies) and per particle
