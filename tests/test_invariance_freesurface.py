@@ -1,6 +1,6 @@
 """A free surface with a local relaxation time (Bingham, Smagorinsky LES) gives the same bits
-on any rank count and process grid, across a periodic axis too, and restarts exactly on
-another rank count.
+on any rank count and process grid (1, 2, 3 ranks, [1, 2, 1] and [2, 2, 1] on 4), across a
+periodic axis too, and restarts exactly on another rank count.
 
 The interface cells take the mean tau of their fluid neighbours, ghost cells included, so
 the ghosts' tau must be exchanged every step (FreeSurface.h_tau): without it the ghosts
@@ -40,7 +40,8 @@ def scene_file(model, tmp_dir):
     return path
 
 
-LAYOUTS = {"2": (2, []), "3": (3, []), "grid_1x2x1": (2, ["parallel.grid=[1,2,1]"])}
+LAYOUTS = {"2": (2, []), "3": (3, []), "grid_1x2x1": (2, ["parallel.grid=[1,2,1]"]),
+           "grid_2x2x1": (4, ["parallel.grid=[2,2,1]"])}
 SERIES_COLS = ("fluid_mass", "kinetic_energy", "max_velocity", "front_position_x", "tau_clipped_fraction",
                "obstacle.bump.force_x", "obstacle.bump.force_z")
 
