@@ -69,7 +69,10 @@ def _prefix():
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from parlbm import __version__
+
     p = argparse.ArgumentParser(prog="parlbm", description="Distributed LBM-DEM solver for debris flows")
+    p.add_argument("--version", action="version", version=f"parlbm {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="run a scene")
