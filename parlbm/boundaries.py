@@ -14,7 +14,7 @@ from parlbm.kernels import boundary as kb
 from parlbm.kernels.codegen import cell_strides
 from parlbm.lattice import C, FACES, MIRROR, OPPOSITE
 
-GAS, FLUID, INTERFACE, SOLID, PARTICLE = 0, 1, 2, 3, 4
+from parlbm.flags import FLUID, GAS, INTERFACE, PARTICLE, SOLID  # noqa: F401 (re-exported)
 FIRST_OBSTACLE = 7
 KINDS = {"no_slip": kb.NO_SLIP, "velocity": kb.VELOCITY, "free_slip": kb.FREE_SLIP,
          "pressure": kb.PRESSURE, "outflow": kb.OUTFLOW}

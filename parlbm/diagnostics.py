@@ -13,6 +13,7 @@ import math
 import numba
 import numpy as np
 
+from parlbm.flags import FLUID, INTERFACE
 from parlbm.lattice import Q
 
 _SPLIT = 26  # each term is hi * 2^26 + lo with |hi|, |lo| < 2^27: int64 sums of 2^36 terms cannot overflow
@@ -48,9 +49,9 @@ def cell_liquid_mass(F, base, G, shape, flag, mass, out):
                 x = i + nx * (j + ny * k)
                 f = flag[x]
                 s = 0.0
-                if f == 1:
+                if f == FLUID:
                     for q in range(Q):
                         s += F[base + q * G + x]
-                elif f == 2:
+                elif f == INTERFACE:
                     s = mass[x]
                 out[i - 1, j - 1, k - 1] = s

@@ -15,6 +15,7 @@ from mpi4py import MPI
 
 from decomposition.halo import HaloExchange
 from parlbm import boundaries
+from parlbm.flags import FLUID, GAS, INTERFACE
 from parlbm.kernels import freesurface as kf
 from parlbm.kernels.codegen import cell_strides
 from parlbm.lattice import Q
@@ -84,9 +85,9 @@ class FreeSurface:
         m = fill rho; fluid cells touching gas become interface (closed layer). Collective."""
         fl = self.fl
         solid = (fl.flag == boundaries.SOLID) | (fl.flag == boundaries.PARTICLE)
-        flag = np.where(fill >= 1.0 - 1e-12, kf.FLUID, np.where(fill <= 1e-12, kf.GAS, kf.INTERFACE))
+        flag = np.where(fill >= 1.0 - 1e-12, FLUID, np.where(fill <= 1e-12, GAS, INTERFACE))
         flag = np.where(solid, fl.flag, flag).astype(np.uint8)
-        gas = flag == kf.GAS
+        gas = flag == GAS
         near_gas = np.zeros_like(gas)
         from parlbm.lattice import C
 
@@ -95,12 +96,12 @@ class FreeSurface:
         near_gas[0, :, :] = near_gas[-1, :, :] = False  # rolled across the ghost layer: ignore
         near_gas[:, 0, :] = near_gas[:, -1, :] = False
         near_gas[:, :, 0] = near_gas[:, :, -1] = False
-        flag = np.where((flag == kf.FLUID) & near_gas, kf.INTERFACE, flag).astype(np.uint8)
+        flag = np.where((flag == FLUID) & near_gas, INTERFACE, flag).astype(np.uint8)
         fl.flag[...] = flag
         rho = np.asarray(rho, dtype=np.float64) * np.ones(fl.shape)
-        self.mass[...] = np.where(flag == kf.INTERFACE, np.minimum(fill, 1.0) * rho,
-                                  np.where(flag == kf.FLUID, rho, 0.0))
-        self.phi[...] = np.where(flag == kf.FLUID, 1.0, np.where(flag == kf.INTERFACE, self.mass / rho, 0.0))
+        self.mass[...] = np.where(flag == INTERFACE, np.minimum(fill, 1.0) * rho,
+                                  np.where(flag == FLUID, rho, 0.0))
+        self.phi[...] = np.where(flag == FLUID, 1.0, np.where(flag == INTERFACE, self.mass / rho, 0.0))
         fl.initialise(rho, u)  # equilibrium on fluid + interface cells, prepare()
         for h in (self.h_flag, self.h_mass, self.h_phi):  # three messages in flight at once
             h.start()

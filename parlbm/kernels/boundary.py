@@ -17,6 +17,7 @@ to no-slip.) F layout and cell numbering (x fastest): see codegen.py; `base` = 1
 import numba
 import numpy as np
 
+from parlbm.flags import FLUID, GAS, INTERFACE, SOLID
 from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
 
@@ -76,7 +77,7 @@ def own_velocity(F, base, G, x, gx, gy, gz):
 
 @numba.njit(inline="always")
 def _fill_near(flag, phi, y, own):
-    return own if flag[y] == 3 else phi[y]  # a solid neighbour counts as the cell's own fill
+    return own if flag[y] == SOLID else phi[y]  # a solid neighbour counts as the cell's own fill
 
 
 # surface_plane, gas_link_density and gas_link are called at each of the 18 links of the
@@ -195,9 +196,9 @@ def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, lin
                 prefetch_write(F, base + q * G + link_x[l] - (_C[q, 0] * sx + _C[q, 1] * sy + _C[q, 2] * sz))
         x0 = link_x[cell_start[c]]
         fx = flag[x0]
-        if fx != 1 and fx != 2:  # gas (free surface): nobody pulls through these links now
+        if fx != FLUID and fx != INTERFACE:  # gas (free surface): nobody pulls through these links now
             continue
-        interface = fs and fx == 2
+        interface = fs and fx == INTERFACE
         dm = 0.0
         # The velocity and surface plane of an interface cell, for a gas-sourced free-slip
         # link only: computed at its first such link (none in a box with no-slip walls).
@@ -218,13 +219,13 @@ def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, lin
                 val = fstar + 6.0 * _W[q] * cu
             elif kind == FREE_SLIP or kind == OUTFLOW:
                 s = link_src[l]
-                if s >= 0 and (flag[s] == 1 or flag[s] == 2):
+                if s >= 0 and (flag[s] == FLUID or flag[s] == INTERFACE):
                     val = F[base + link_qs[l] * G + s]
-                    if interface and kind == FREE_SLIP and flag[s] == 2:
+                    if interface and kind == FREE_SLIP and flag[s] == INTERFACE:
                         dm += 0.5 * (phi[x] + phi[s]) * (val - fstar)
                         F[base + q * G + y] = val
                         continue
-                elif interface and kind == FREE_SLIP and s >= 0 and flag[s] == 0:
+                elif interface and kind == FREE_SLIP and s >= 0 and flag[s] == GAS:
                     if not plane:
                         vx, vy, vz, usq = own_velocity(F, base, G, x0, gx, gy, gz)
                         k, nx, ny, nz, d = surface_plane(flag, phi, x0, sx, sy, sz, gx, gy, gz)
@@ -249,7 +250,7 @@ def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, lin
 def _link_momentum(F, base, G, sx, sy, sz, x, q, flag, fs, rho_gas):
     """Momentum link (x, q) moves into the solid along c_qb: f*_qb(x) + f_q(y); with a free
     surface (fs) relative to the gas pressure, and 0 from a gas cell (see link_forces)."""
-    if fs and flag[x] == 0:
+    if fs and flag[x] == GAS:
         return 0.0
     y = x - (_C[q, 0] * sx + _C[q, 1] * sy + _C[q, 2] * sz)
     m = F[base + _OPP[q] * G + x] + F[base + q * G + y]
@@ -351,7 +352,7 @@ def set_equilibrium(F, base, shape, flag, fluid, rho, u):
     for k in numba.prange(nz):
         for j in range(ny):
             for i in range(nx):
-                if flag[i, j, k] != fluid and flag[i, j, k] != 2:
+                if flag[i, j, k] != fluid and flag[i, j, k] != INTERFACE:
                     continue
                 n = i + nx * (j + ny * k)
                 r = rho[i, j, k]
@@ -380,7 +381,7 @@ def open_link_flux(F, base, G, sx, sy, sz, link_x, link_q, open_links, flag):
     for t in range(open_links.shape[0]):
         l = open_links[t]
         x = link_x[l]
-        if flag[x] != 1 and flag[x] != 2:  # fluid and interface cells (m; interface_exchange)
+        if flag[x] != FLUID and flag[x] != INTERFACE:  # fluid and interface cells (m; interface_exchange)
             continue
         q = link_q[l]
         y = x - (_C[q, 0] * sx + _C[q, 1] * sy + _C[q, 2] * sz)

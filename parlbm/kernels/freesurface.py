@@ -1,8 +1,7 @@
 """Free-surface kernels (mass tracking, Koerner et al. 2005 / Thuerey 2007).
 
-Cell flags: GAS 0, FLUID 1, INTERFACE 2, SOLID 3; during a conversion pass also TO_FLUID,
-TO_GAS, NEW_IF (gas -> interface), IF_FROM_FLUID (fluid -> interface), REVERTED (a TO_GAS
-cell with no interface neighbour to take its mass stays interface).
+Cell flags: parlbm.flags (GAS, FLUID, INTERFACE, SOLID, PARTICLE and, during a conversion
+pass, TO_FLUID, TO_GAS, NEW_IF, IF_FROM_FLUID, REVERTED).
 
 Mass bookkeeping: total mass = sum over fluid cells of rho (= sum of their populations) +
 sum over interface cells of m. Interface cells exchange mass with fluid and interface
@@ -32,8 +31,8 @@ from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
 from parlbm.rheology import P_MAGIC, P_TAU0
 
-GAS, FLUID, INTERFACE, SOLID = 0, 1, 2, 3
-TO_FLUID, TO_GAS, NEW_IF, IF_FROM_FLUID, REVERTED = 5, 6, 7, 8, 9
+from parlbm.flags import (FLUID, GAS, IF_FROM_FLUID, INTERFACE, NEW_IF, PARTICLE, REVERTED, SOLID,  # noqa: F401
+                          TO_FLUID, TO_GAS)
 
 AHEAD = 16  # kernels over the interface cells ask for the populations of the cell this far ahead
 
@@ -494,7 +493,7 @@ def gather_and_finalise(F, base, G, shape, band, flag, mass, share, flag_out, ph
     for t in numba.prange(band.shape[0]):
         x = band[t]
         f = flag[x]
-        if f == GAS or f == SOLID or f == 4:
+        if f == GAS or f == SOLID or f == PARTICLE:
             flag_out[x] = f
             phi[x] = 0.0
             if f == GAS:
