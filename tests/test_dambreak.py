@@ -35,9 +35,10 @@ def test_front_follows_martin_moyce(front):
     model = np.interp(MM_T, T, Z)
     err = np.abs(model / MM_Z - 1)
     print("T", MM_T, "Z model", np.round(model, 3), "experiment", MM_Z, "relative error", np.round(err, 3))
-    # measured at dx = 2 mm (2 ranks): mean 5.2%, max 9.9% (the model runs slightly ahead)
+    # measured at dx = 2 mm (2 ranks): mean 4.9%, max 9.9% (the model runs slightly ahead);
+    # asserted about 1.2-1.3x that
     assert err.max() < 0.12
-    assert err.mean() < 0.07
+    assert err.mean() < 0.063
 
 
 def test_front_below_ritter_bound(front):

@@ -206,7 +206,6 @@ def test_rest_state_restart_is_exact():
     assert np.array_equal(a.store.hxi[ia], b.store.hxi[ib])
 
 
-@pytest.mark.slow
 def test_packed_bed_reaches_rest():
     """The 2000-sphere bed (tests/mpi/test_dem_mpi.py runs it on 2, 3 ranks) settles: kinetic
     energy down by more than 4 orders of magnitude from its peak, half the grains still to
