@@ -61,3 +61,32 @@ def test_override_makes_unstable_in_process(capsys):
     with pytest.raises(StabilityError, match=r"^lattice Mach 0.52 exceeds the limit 0.35"):
         main_check(SCENES / "stable.toml", ["time.dt=0.0015", "time.characteristic_velocity=1.0"])
     assert "verdict: UNSTABLE" in capsys.readouterr().out
+
+
+def test_check_refuses_what_run_refuses(tmp_path):
+    """A scene that `run` cannot run (here [fluid] with [particles]: no coupling yet) gets the
+    same refusal from `check`, not "verdict: stable": exit 2 and the same one-line message."""
+    text = (SCENES / "stable.toml").read_text() + """
+[particles]
+[[particles.material]]
+name = "grain"
+density = 2500.0
+young_modulus = 1.0e6
+poisson_ratio = 0.3
+restitution = 0.5
+friction = 0.5
+
+[[particles.particle]]
+position = [0.005, 0.005, 0.005]
+diameter = 0.002
+material = "grain"
+"""
+    scene = tmp_path / "coupled.toml"
+    scene.write_text(text)
+    c = check(scene)
+    r = subprocess.run([sys.executable, "-m", "parlbm", "run", str(scene), "--out", str(tmp_path / "out")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert c.returncode == r.returncode == 2, (c.stdout, c.stderr, r.stderr)
+    assert "verdict: stable" not in c.stdout
+    msg = "fluid-particle coupling is not available yet"
+    assert msg in c.stderr and msg in r.stderr
