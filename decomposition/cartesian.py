@@ -77,12 +77,18 @@ def split_extent(n, p, r):
     return start, start + base + (r < rem)
 
 
-def _block_of(idx, n, p):
-    """Block index holding cell ``idx`` (scalar or array) for ``split_extent(n, p, .)``."""
-    base, rem = divmod(n, p)
-    big = rem * (base + 1)
-    idx = np.asarray(idx)
-    return np.where(idx < big, idx // (base + 1), rem + (idx - big) // base)
+def equal_cuts(n, p):
+    """Cut positions ``(0, c_1, ..., n)`` of ``n`` cells split into ``p`` blocks as by
+    :func:`split_extent` (the default of a :class:`ProcessGrid`)."""
+    return tuple([split_extent(n, p, r)[0] for r in range(int(p))] + [int(n)])
+
+
+def _check_cuts(cuts, n, p, axis):
+    cuts = tuple(int(c) for c in cuts)
+    if len(cuts) != p + 1 or cuts[0] != 0 or cuts[-1] != n or any(b <= a for a, b in zip(cuts, cuts[1:])):
+        raise ValueError(f"cuts along {AXES[axis]} must be {p + 1} increasing cell indices from 0 to {n} "
+                         f"(every block at least one cell), got {list(cuts)}")
+    return cuts
 
 
 class ProcessGrid:
@@ -91,25 +97,28 @@ class ProcessGrid:
     Attributes: ``comm``, ``size``, ``rank``, ``dims`` (px, py, pz), ``coords`` (this rank's
     block), ``global_shape`` (nx, ny, nz), ``periodic`` (3 bools).
     ``dims`` is "auto" (see :func:`auto_dims`) or ``(px, py, pz)`` with product ``comm`` size.
-    Construction is local (no communication).
+    ``cuts`` (per axis, ``p + 1`` increasing cell indices from 0 to n) gives the blocks'
+    extents: block ``c`` of an axis holds cells ``[cuts[c], cuts[c + 1])``. Default: the
+    equal split of :func:`split_extent`; a load balancer passes its own (a rectilinear split).
+    Construction is local (no communication); every rank must be given the same cuts.
     """
 
-    def __init__(self, comm, global_shape, periodic, dims="auto"):
+    def __init__(self, comm, global_shape, periodic, dims="auto", cuts=None):
         size, rank = (1, 0) if comm is None else (comm.Get_size(), comm.Get_rank())
-        self._setup(comm, size, rank, global_shape, periodic, dims)
+        self._setup(comm, size, rank, global_shape, periodic, dims, cuts)
 
     @classmethod
-    def geometry(cls, size, rank, global_shape, periodic, dims="auto"):
+    def geometry(cls, size, rank, global_shape, periodic, dims="auto", cuts=None):
         """A grid seen from ``rank`` of ``size`` ranks, without a communicator.
 
         For geometry queries only (extents, neighbours, owners, subdomain shapes); a halo
         exchange that needs messages refuses it.
         """
         self = cls.__new__(cls)
-        self._setup(None, int(size), int(rank), global_shape, periodic, dims)
+        self._setup(None, int(size), int(rank), global_shape, periodic, dims, cuts)
         return self
 
-    def _setup(self, comm, size, rank, global_shape, periodic, dims):
+    def _setup(self, comm, size, rank, global_shape, periodic, dims, cuts=None):
         self.comm, self.size, self.rank = comm, size, rank
         self.global_shape = _shape3(global_shape)
         self.periodic = _periodic3(periodic)
@@ -123,6 +132,12 @@ class ProcessGrid:
                              f"but there are {size} ranks: px*py*pz must equal the number of ranks")
         if not 0 <= rank < size:
             raise ValueError(f"rank {rank} out of range for {size} ranks")
+        if cuts is None:
+            cuts = [equal_cuts(n, p) for n, p in zip(self.global_shape, self.dims)]
+        if len(cuts) != 3:
+            raise ValueError(f"cuts must be given for the 3 axes, got {len(cuts)}")
+        self.cuts = tuple(_check_cuts(c, n, p, a) for a, (c, n, p) in
+                          enumerate(zip(cuts, self.global_shape, self.dims)))
         self.coords = self.coords_of(rank)
 
     def __repr__(self):
@@ -144,7 +159,12 @@ class ProcessGrid:
     def extent(self, coords=None):
         """Global cell ranges ``((i0, i1), (j0, j1), (k0, k1))`` of a block (default: this rank's)."""
         coords = self.coords if coords is None else coords
-        return tuple(split_extent(n, p, c) for n, p, c in zip(self.global_shape, self.dims, coords))
+        return tuple((cut[int(c)], cut[int(c) + 1]) for cut, c in zip(self.cuts, coords))
+
+    def block_widths(self, axis):
+        """Cells of each block along ``axis`` (from the cuts)."""
+        c = self.cuts[axis]
+        return [b - a for a, b in zip(c, c[1:])]
 
     def neighbour(self, offset, coords=None):
         """Rank of the block at ``coords + offset`` (offset in {-1, 0, 1}^3), or ``MPI.PROC_NULL``.
@@ -168,7 +188,7 @@ class ProcessGrid:
         for a in range(3):
             if not 0 <= int(cells[a]) < self.global_shape[a]:
                 raise ValueError(f"cell {tuple(int(c) for c in cells)} outside the lattice {list(self.global_shape)}")
-        return self.rank_of([int(_block_of(int(c), n, p)) for c, n, p in zip(cells, self.global_shape, self.dims)])
+        return self.rank_of([int(np.searchsorted(cut, int(c), side="right")) - 1 for c, cut in zip(cells, self.cuts)])
 
     def owner_of_point(self, x, origin, dx):
         """Rank owning point ``x`` (shape (3,) or (N, 3)) of a lattice at ``origin`` with spacing ``dx``.
@@ -186,7 +206,7 @@ class ProcessGrid:
         blocks = []
         for a in range(3):
             n, p = self.global_shape[a], self.dims[a]
-            lower = origin[a] + np.array([split_extent(n, p, r)[0] for r in range(p)]) * dx[a]
+            lower = origin[a] + np.array(self.cuts[a][:-1]) * dx[a]
             upper = origin[a] + n * dx[a]
             xa = x[..., a]
             bad = ~((xa >= origin[a]) & (xa <= upper))

@@ -22,7 +22,6 @@ import itertools
 import numpy as np
 from mpi4py import MPI
 
-from decomposition.cartesian import split_extent
 
 OFFSETS = tuple(d for d in itertools.product((-1, 0, 1), repeat=3) if d != (0, 0, 0))
 _INDEX = {d: n for n, d in enumerate(OFFSETS)}
@@ -42,11 +41,9 @@ class Migrator:
         self.lo = self.origin + np.array([e[0] for e in ext]) * self.dx
         self.hi = self.origin + np.array([e[1] for e in ext]) * self.dx
         # smallest block size per axis over all blocks (same on every rank)
-        self.min_block = np.array([min(split_extent(n[a], grid.dims[a], r)[1] - split_extent(n[a], grid.dims[a], r)[0]
-                                       for r in range(grid.dims[a])) for a in range(3)]) * self.dx
+        self.min_block = np.array([min(grid.block_widths(a)) for a in range(3)]) * self.dx
         # lower block boundaries per axis (m), for owners()
-        self._lower = [self.origin[a] + np.array([split_extent(n[a], grid.dims[a], r)[0]
-                                                  for r in range(grid.dims[a])]) * self.dx for a in range(3)]
+        self._lower = [self.origin[a] + np.array(grid.cuts[a][:-1]) * self.dx for a in range(3)]
         self._stride = np.array([grid.dims[1] * grid.dims[2], grid.dims[2], 1])
         self.links = []  # (offset, rank, shift)
         for d in OFFSETS:

@@ -38,7 +38,9 @@ class Run:
     stop_request = None         # checkpoint.StopRequest while signals / the wall time are watched
     stop_reason = None          # why the run stopped early: "SIGTERM", "SIGUSR1" or "wall time"
 
-    def __init__(self, scene, comm, out_dir=None, progress=True):
+    def __init__(self, scene, comm, out_dir=None, progress=True, cuts=None):
+        """`cuts`: the process grid's per-axis cut positions (decomposition.cartesian.ProcessGrid;
+        default: the equal split)."""
         self.scene, self.comm, self.out_dir = scene, comm, out_dir
         self.units = p = LatticeParams.from_scene(scene)
         self.verdicts = assess(p, scene)
@@ -52,7 +54,7 @@ class Run:
         if scene.fluid is None:
             raise UserError("a scene without [fluid] is a dry granular run: use GranularRun (parlbm run does)")
         dims = scene.parallel.grid
-        self.grid = ProcessGrid(comm, p.shape, scene.domain.periodic, dims)
+        self.grid = ProcessGrid(comm, p.shape, scene.domain.periodic, dims, cuts)
         self.sub = Subdomain(self.grid)
         self.table = boundaries.BoundaryTable(scene, p)
         flag, bid = boundaries.build_flags(scene, p, self.sub)
@@ -417,14 +419,14 @@ class GranularRun(Run):
     The clock steps at the DEM time step; snapshots hold the particles; series.csv holds the
     particle columns; checkpoints hold every particle record (springs, Gear derivatives)."""
 
-    def __init__(self, scene, comm, out_dir=None, progress=True):
+    def __init__(self, scene, comm, out_dir=None, progress=True, cuts=None):
         from parlbm.dem import Granular
 
         if not scene.has_particles:
             raise UserError("the scene has neither [fluid] nor [particles]: nothing to simulate")
         self.scene, self.comm, self.out_dir = scene, comm, out_dir
         self.units = p = LatticeParams.from_scene(scene)
-        self.grid = ProcessGrid(comm, p.shape, scene.domain.periodic, scene.parallel.grid)
+        self.grid = ProcessGrid(comm, p.shape, scene.domain.periodic, scene.parallel.grid, cuts)
         self.sub = Subdomain(self.grid)
         self.fluid = self.fs = self.rheology = None
         self.granular = g = Granular(scene, comm, self.grid)

@@ -231,3 +231,29 @@ def test_start_finish_protocol_and_refusals():
     geo = Subdomain(ProcessGrid.geometry(2, 0, (4, 4, 4), True, (2, 1, 1)))
     with pytest.raises(ValueError, match="communicator"):
         HaloExchange(geo, geo.zeros())
+
+
+def test_explicit_cuts_set_extents_and_owners():
+    """A process grid with uneven per-axis cuts (a load balancer's): each block's extent comes
+    from the cuts, the blocks tile the lattice, and the owner of every cell and of points on
+    the bounds is the block whose extent holds it."""
+    shape, dims, cuts = (20, 6, 9), (3, 1, 2), ((0, 2, 13, 20), (0, 6), (0, 7, 9))
+    owner = np.full(shape, -1)
+    for rank in range(6):
+        g = ProcessGrid.geometry(6, rank, shape, (False, True, False), dims, cuts)
+        (i0, i1), (j0, j1), (k0, k1) = g.extent()
+        assert (i0, i1) == cuts[0][g.coords[0]:g.coords[0] + 2] and (k0, k1) == cuts[2][g.coords[2]:g.coords[2] + 2]
+        assert np.all(owner[i0:i1, j0:j1, k0:k1] == -1)
+        owner[i0:i1, j0:j1, k0:k1] = rank
+        assert tuple(int(n) for n in Subdomain(g).shape) == (i1 - i0, j1 - j0, k1 - k0)
+        assert g.block_widths(0) == [2, 11, 7]
+    assert np.all(owner >= 0)
+    g = ProcessGrid.geometry(6, 0, shape, (False, True, False), dims, cuts)
+    for i, j, k in [(0, 0, 0), (1, 5, 6), (2, 0, 7), (12, 3, 8), (13, 0, 0), (19, 5, 8)]:
+        assert g.owner_of_cell(i, j, k) == owner[i, j, k]
+    pts = np.array([[2.0, 0.5, 7.0], [12.999, 5.9, 6.999], [20.0, 6.0, 9.0]])  # dx = 1: bounds at the cuts
+    assert list(g.owner_of_point(pts, (0, 0, 0), 1.0)) == [owner[2, 0, 7], owner[12, 5, 6], owner[19, 5, 8]]
+    with pytest.raises(ValueError, match="cuts along x"):
+        ProcessGrid.geometry(6, 0, shape, (False, True, False), dims, ((0, 13, 13, 20), (0, 6), (0, 7, 9)))
+    with pytest.raises(ValueError, match="cuts along z"):
+        ProcessGrid.geometry(6, 0, shape, (False, True, False), dims, ((0, 2, 13, 20), (0, 6), (0, 9)))
