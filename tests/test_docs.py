@@ -171,3 +171,10 @@ def test_dambreak_plot_script_reads_a_series(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "dambreak_front.png").stat().st_size > 0
+
+
+def test_user_docs_carry_no_development_history_words():
+    """History goes to CHANGELOG.md; the user documentation speaks of the code as it is."""
+    for doc, text in _texts():
+        for word in ("session", "sessions"):
+            assert not re.search(rf"\b{word}\b", text, flags=re.I), f"{doc.name} says '{word}'"
