@@ -69,12 +69,21 @@ def test_docs_exist_and_link_to_each_other():
         assert f"]({page}" in readme, f"README.md does not link to {page}"
 
 
-def test_markdown_links_point_to_files():
+def _anchors(text):
+    """GitHub's heading anchors: lower case, punctuation dropped, spaces as hyphens."""
+    return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-")
+            for h in re.findall(r"^#+ (.*)$", text, flags=re.M)}
+
+
+def test_markdown_links_point_to_files_and_headings():
     for doc, text in _texts():
-        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", text):
+        for target, anchor in re.findall(r"\]\(([^)#\s]*)(?:#([^)\s]*))?\)", text):
             if re.match(r"^[a-z]+:", target):
                 continue  # http(s), mailto
-            assert (doc.parent / target).exists(), f"{doc.name}: link to {target} (no such file)"
+            page = doc.parent / target if target else doc
+            assert page.exists(), f"{doc.name}: link to {target} (no such file)"
+            if anchor:
+                assert anchor in _anchors(page.read_text()), f"{doc.name}: link to {target}#{anchor} (no such heading)"
 
 
 @pytest.mark.parametrize("doc,path", _paths())
