@@ -25,7 +25,7 @@ from mpi4py import MPI
 
 OFFSETS = tuple(d for d in itertools.product((-1, 0, 1), repeat=3) if d != (0, 0, 0))
 _INDEX = {d: n for n, d in enumerate(OFFSETS)}
-TAG_MIGRATE_COUNT, TAG_MIGRATE, TAG_GHOST = 7100, 7200, 7300
+TAG_MIGRATE_COUNT, TAG_MIGRATE, TAG_GHOST, TAG_RETURN = 7100, 7200, 7300, 7500
 
 
 class Migrator:
@@ -152,7 +152,71 @@ class Migrator:
                 sends[(r, _INDEX[tuple(-s for s in d)])] = g
         got = self._exchange_ghosts(sends, rec.dtype) if self.peers else []
         parts = local + got
+        # the rank each ghost row came from (its owner), for return_sums
+        recv_ranks = [r for _, r, _ in self.links if r != self.grid.rank]
+        self.ghost_source = np.concatenate(
+            [np.full(len(g), self.grid.rank, np.int64) for g in local]
+            + [np.full(len(g), r, np.int64) for g, r in zip(got, recv_ranks)]) if parts else np.zeros(0, np.int64)
         return np.concatenate(parts) if parts else rec[:0]
+
+    def return_sums(self, owned_ids, owned_rows, owned_terms, ghost_ids, ghost_rows, ghost_terms):
+        """Per-particle sums of terms accumulated on the owners and on their ghosts (the
+        coupling's hydrodynamic force and torque: one term per fluid link of a particle).
+
+        ``owned_ids`` (n,): my particles' ids; ``owned_rows`` (t,) and ``owned_terms`` (t, m):
+        terms on my particles (rows into owned_ids; a row may repeat). ``ghost_ids`` (g,): the
+        ids of the rows of the last :meth:`ghosts` call; ``ghost_rows`` (u,) and
+        ``ghost_terms`` (u, m): terms on those ghosts. Returns (n, m): for each owned particle
+        the sum of all its terms on every rank. Each term is rounded to 2^-52 of the largest
+        term's magnitude over all ranks (per column) and the terms are added as integers, so
+        the sums have the same bits whatever the decomposition and the order. Collective.
+        """
+        owned_ids = np.asarray(owned_ids, np.int64)
+        owned_terms = np.asarray(owned_terms, np.float64).reshape(len(owned_rows), -1)
+        m = owned_terms.shape[1] if owned_terms.size else np.asarray(ghost_terms).reshape(len(ghost_rows), -1).shape[1]
+        ghost_terms = np.asarray(ghost_terms, np.float64).reshape(len(ghost_rows), m)
+        if len(ghost_ids) != len(self.ghost_source):
+            raise ValueError(f"{len(ghost_ids)} ghost ids given, the last ghosts() returned {len(self.ghost_source)}")
+        local_max = np.zeros(m)
+        for v in (owned_terms, ghost_terms):
+            if len(v):
+                local_max = np.maximum(local_max, np.abs(v).max(axis=0))
+        vmax = local_max.copy()
+        if self.comm is not None:
+            self.comm.Allreduce(local_max, vmax, op=MPI.MAX)
+        if not np.all(np.isfinite(vmax)):
+            raise FloatingPointError("return_sums: a term is not finite")
+        exp = np.array([52 - int(np.frexp(v)[1]) if v > 0 else 0 for v in vmax])
+        rec_dtype = np.dtype([("id", np.int64), ("q", np.int64, (m,))])
+
+        def quantise(ids, v):
+            r = np.empty(len(ids), rec_dtype)
+            r["id"] = ids
+            r["q"] = np.rint(np.ldexp(v, exp)).astype(np.int64)
+            return r
+
+        ghost_rows = np.asarray(ghost_rows, np.int64)
+        back = quantise(np.asarray(ghost_ids, np.int64)[ghost_rows], ghost_terms)
+        source = self.ghost_source[ghost_rows]  # each ghost term goes back to its particle's owner
+        me = self.grid.rank
+        parts = [quantise(owned_ids[np.asarray(owned_rows, np.int64)], owned_terms), back[source == me]]
+        if self.peers:
+            parts += self._exchange({(p, 0): back[source == p] for p in self.peers}, rec_dtype, TAG_RETURN)
+        allr = np.concatenate(parts)
+        order = np.argsort(owned_ids, kind="stable")
+        sorted_ids = owned_ids[order]
+        pos = np.searchsorted(sorted_ids, allr["id"])
+        if len(allr) and (np.any(pos >= len(owned_ids))
+                          or np.any(sorted_ids[np.minimum(pos, len(owned_ids) - 1)] != allr["id"])):
+            raise ValueError("return_sums: a term's particle is not owned by the rank its ghost came from")
+        rows = order[pos]
+        hi = allr["q"] >> 26
+        lo = allr["q"] - (hi << 26)
+        hs = np.zeros((len(owned_ids), m), np.int64)
+        ls = np.zeros((len(owned_ids), m), np.int64)
+        np.add.at(hs, rows, hi)  # integers: exact in any order
+        np.add.at(ls, rows, lo)
+        return np.ldexp(hs.astype(np.float64), 26 - exp) + np.ldexp(ls.astype(np.float64), -exp)
 
     def _exchange_ghosts(self, sends, dtype):
         """Like _exchange, but the receiver posts one receive per link (source, tag of the link)."""

@@ -74,3 +74,68 @@ def test_migrate_and_ghosts(periodic, dims):
     # the payload travels unchanged
     by_id = {int(r["id"]): r["payload"] for r in allrec}
     assert all(np.array_equal(r["payload"], by_id[int(r["id"])]) for r in got)
+
+
+def link_terms(n_particles, k=12, seed=11):
+    """Each particle's terms (a coupling's link forces): k terms at points within WIDTH/2 of
+    its centre, of magnitudes from 1e-6 to 1e3 (where the order of a float sum shows)."""
+    rng = np.random.default_rng(seed)
+    offset = (rng.random((n_particles, k, 3)) - 0.5) * WIDTH
+    value = rng.standard_normal((n_particles, k, 3)) * 10.0 ** rng.uniform(-6, 3, (n_particles, k, 1))
+    return offset, value
+
+
+@pytest.mark.parametrize("periodic", [(True, True, True), (False, True, False)])
+@pytest.mark.parametrize("cuts", ["equal", "uneven"])
+def test_return_sums_exact_on_any_decomposition(periodic, cuts):
+    """Terms computed where their point lies (by the owner of that point: the particle's owner
+    or a rank holding it as a ghost) and returned to the owner: the sums have the bits of the
+    one-rank answer, for equal and uneven blocks."""
+    comm = MPI.COMM_WORLD
+    allrec = world(n=300)
+    offset, value = link_terms(len(allrec))
+    L = np.array(SHAPE) * DX
+
+    def run(c):
+        dims = [c.size, 1, 1]
+        cut = None
+        if cuts == "uneven" and c.size > 1:
+            first = 3  # 0.3 m: at least the ghost width
+            cut = ([0] + [first + (SHAPE[0] - first) * r // (c.size - 1) for r in range(c.size)], (0, SHAPE[1]),
+                   (0, SHAPE[2]))
+        m = Migrator(ProcessGrid(c, SHAPE, periodic, dims, cut), DX)
+        mine = allrec[m.owners(allrec["x"]) == c.rank]
+        ghosts = m.ghosts(mine["x"], WIDTH, lambda rows: mine[rows])
+
+        def terms_at(rec, shifted_x):
+            """The terms whose point (the record's position + offset) lies in my block."""
+            rows, vals = [], []
+            for r, (i, x) in enumerate(zip(rec["id"], shifted_x)):
+                pts = x + offset[i]
+                inside = np.all((pts >= m.lo) & (pts < m.hi), axis=1)
+                if not periodic[0]:
+                    inside &= (pts[:, 0] >= 0) & (pts[:, 0] < L[0])
+                for t in np.flatnonzero(inside):
+                    rows.append(r)
+                    vals.append(value[i, t])
+            return np.array(rows, np.int64), np.array(vals).reshape(-1, 3)
+
+        orows, oterms = terms_at(mine, mine["x"])
+        grows, gterms = terms_at(ghosts, ghosts["x"])
+        sums = m.return_sums(mine["id"], orows, oterms, ghosts["id"], grows, gterms)
+        got = c.allgather((mine["id"], sums))
+        ids = np.concatenate([g[0] for g in got])
+        o = np.argsort(ids)
+        return ids[o], np.concatenate([g[1] for g in got])[o]
+
+    ids1, ref = run(MPI.COMM_SELF)
+    ids, par = run(comm)
+    assert np.array_equal(ids, ids1) and np.array_equal(ids, allrec["id"])
+    assert np.array_equal(par, ref)
+    # and the sums are the sums of the terms that lie in the domain (to rounding)
+    want = np.zeros_like(ref)
+    for i in range(len(allrec)):
+        pts = allrec["x"][i] + offset[i]
+        ok = np.all((pts >= 0) | np.array(periodic), axis=1) & np.all((pts < L) | np.array(periodic), axis=1)
+        want[i] = value[i][ok].sum(axis=0)
+    assert np.allclose(par, want, rtol=1e-12, atol=1e-12 * np.abs(value).max())
