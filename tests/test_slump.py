@@ -85,7 +85,8 @@ PLANAR = os.path.join(REPO, "tests", "scenes", "slump_planar.toml")
 PLANAR_TOL = {
     # measured L +0.8%; bands -3, -1, +1, +3, +5% (mean 2.5%); with the step mean 2.4%
     5.0: {"L": 0.012, "mean": 0.033, "max": 0.067, "step_mean": 0.032},
-    # measured L -3.7%; bands +3, +4, +5, +7, +10% (mean 5.6%)
+    # measured L -3.7%; bands +3, +4, +5, +7, +10% (mean 5.6%); its error with the front step
+    # is not measured yet since the tau exchange (was 0.6%): the 8% bound is provisional
     2.5: {"L": 0.048, "mean": 0.073, "max": 0.13, "step_mean": 0.08},
 }
 
