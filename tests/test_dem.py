@@ -331,6 +331,10 @@ def test_column_collapse_runout_follows_the_linear_regime():
           "exponent", exponent)
     assert LUBE < fit < LAJEUNESSE, (a, lam, fit)
     assert abs(exponent - 1) < 0.15 and lam.max() < 1.15 * lam.min(), (a, lam, slope, icpt, exponent)
+    # regression bounds, closer than the published range: within 5% of the measured lambdas
+    # (1.642, 1.511, 1.625) and of the measured fit 1.593
+    assert np.all(np.abs(lam / np.array([1.642, 1.511, 1.625]) - 1) < 0.05), lam
+    assert abs(fit / 1.593 - 1) < 0.05, fit
 
 
 def test_substeps_and_dt_change_keep_free_flight_exact():
