@@ -15,6 +15,7 @@ from parlbm import boundaries
 from parlbm.kernels import boundary as kb
 from parlbm.kernels.codegen import stream_collide_kernels, wants_prefetch
 from parlbm.lattice import C, Q
+from parlbm.timing import Laps
 
 TRT_MAGIC = 3.0 / 16.0
 
@@ -64,6 +65,7 @@ class Fluid:
         self.halos = [HaloExchange(sub, self.copy(p), stencil=C) for p in (0, 1)]
         self.rebuild()
         self.forces = np.zeros((len(table.kind), 3))
+        self.laps = Laps()  # seconds per piece of the step (parlbm.timing)
 
     def rebuild(self):
         """Recompute fluid runs and boundary links from the flag field. Local."""
@@ -117,9 +119,13 @@ class Fluid:
 
     def step(self):
         """One stream-collide step for this block. Collective (halo exchange)."""
+        laps = self.laps
+        laps.begin()
         self.collide_runs()
+        laps.lap("fluid: stream-collide")
         self.parity ^= 1
         self.prepare()
+        laps.lap("fluid: halo exchange, wall links")
 
     def clipped_cells(self) -> int:
         """Cells whose relaxation time was clipped in the last step (this rank). Local."""

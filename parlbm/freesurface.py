@@ -144,15 +144,21 @@ class FreeSurface:
             self.iclipped = np.zeros(2 * len(self.lone), dtype=np.int64)
         clipped = self.iclipped[: len(self.lone)]
         clipped[:] = 0
+        laps = fl.laps
+        laps.begin()
         common = (fl.F, src, G, sx, sy, sz)
         fields = (f["flag"], f["mass"], f["phi"], self.wall_dm, RHO_GAS, *fl.g, self.rho_in)
         kf.interface_exchange(*common, self.joined, *fields)  # before the runs: they pull its gas slots
+        laps.lap("free surface: interface exchange")
         fl.collide_runs()
+        laps.lap("fluid: stream-collide")
         if self.h_tau is not None:  # the ghosts' tau of this step, for the interface cells' mean
             self.h_tau.exchange()
+            laps.lap("rheology: tau halo exchange")
         # after the runs: with a rheology the interface cells take the fluid's tau of this step
         kf.interface_exchange_collide(*common, self.lone, *fields, dst, fl.omp, fl.omm, self.tau_flat, fl.rparams,
                                       model, rh is not None and rh.collision == "trt", clipped)
+        laps.lap("free surface: interface stream-collide")
         fl.parity = p = 1 - p
         base = p * Q * G
         if self.needs_mom:  # overlapped with mark
@@ -174,12 +180,16 @@ class FreeSurface:
         self.h_share.exchange()
         kf.gather_and_finalise(fl.F, base, G, self.shape_arr, band, f["flag"], f["mass"], f["share"], f["tmp"],
                                f["phi"])
+        laps.lap("free surface: conversions")
         for h in (self.h_flag, self.h_mass, self.h_phi):  # three messages in flight at once
             h.start()
         for h in (self.h_flag, self.h_mass, self.h_phi):
             h.finish()
+        laps.lap("free surface: flag, mass, fill halo exchange")
         self.rebuild()
+        laps.lap("free surface: runs and interface lists")
         fl.prepare()
+        laps.lap("fluid: halo exchange, wall links")
 
     # -- diagnostics -----------------------------------------------------------------------------
     def clipped_cells(self) -> int:

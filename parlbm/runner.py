@@ -279,6 +279,7 @@ class Run:
         if comm.Get_rank() == 0:
             os.makedirs(os.path.join(self.out_dir, "snapshots"), exist_ok=True)
         comm.Barrier()
+        self._run_info = info
         output.write_run_json(comm, self.out_dir, info)
         cols = series_columns + [f"obstacle.{o.name}.force_{a}" for o in self.scene.obstacles for a in "xyz"]
         self.series = output.SeriesWriter(comm, self.out_dir, cols)
@@ -405,7 +406,33 @@ class Run:
                 self.write_snapshot()
         if self.out_dir is not None:
             self.write_checkpoint()
+            self.write_timings()
         return self
+
+    def step_seconds(self):
+        """Wall seconds per named piece of the time step on this rank, since the start of this
+        process (parlbm.timing), and the output callbacks'. Local."""
+        secs = dict(self.fluid.laps.seconds) if self.fluid is not None else {}
+        if getattr(self, "granular", None) is not None:
+            secs.update({f"dem: {k}": v for k, v in self.granular.timers.items()})
+        secs["output, diagnostics, checkpoints"] = self.sim.callback_seconds
+        return secs
+
+    def write_timings(self):
+        """Where the time went (max and mean over ranks per piece of the step): printed by rank
+        0 with the progress lines and kept in run.json as time_per_step_piece. Collective."""
+        from parlbm import output
+        from parlbm.timing import format_table, phase_table
+
+        rows = phase_table(self.comm, self.step_seconds())
+        steps = self.sim.step
+        if self.sim.progress:
+            print(format_table(rows, steps), flush=True)
+        info = dict(self._run_info)
+        info["time_per_step_piece"] = {"steps": steps, "ranks": self.comm.Get_size(),
+                                       "pieces": [{"name": n, "seconds_max": mx, "seconds_mean": mean,
+                                                   "share": share} for n, mx, mean, share in rows]}
+        output.write_run_json(self.comm, self.out_dir, info)
 
     def snapshots_written_at(self):
         d = os.path.join(self.out_dir, "snapshots")

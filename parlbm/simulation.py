@@ -74,6 +74,7 @@ class Simulation:
         # run after the first step (the kernels' compile message and its time), or None
         self.before_first = before_first
         self.wall_start = None
+        self.callback_seconds = 0.0  # wall seconds in the callbacks (output, diagnostics, checkpoints)
 
     @property
     def time(self) -> float:
@@ -104,8 +105,10 @@ class Simulation:
         while self.step < self.stop_step:
             self.advance()
             self.step += 1
+            tc = _time.perf_counter()
             for fn in self._due():
                 fn(self)
+            self.callback_seconds += _time.perf_counter() - tc
             if self.progress:
                 now = _time.perf_counter()
                 done = self.step - start_step
