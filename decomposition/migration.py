@@ -163,7 +163,8 @@ class Migrator:
         """Per-particle sums of terms accumulated on the owners and on their ghosts (the
         coupling's hydrodynamic force and torque: one term per fluid link of a particle).
 
-        ``owned_ids`` (n,): my particles' ids; ``owned_rows`` (t,) and ``owned_terms`` (t, m):
+        ``owned_ids`` (n,): my particles' ids; ``owned_rows`` (t,) and ``owned_terms`` (t, m), 2-D
+        also when t = 0:
         terms on my particles (rows into owned_ids; a row may repeat). ``ghost_ids`` (g,): the
         ids of the rows of the last :meth:`ghosts` call; ``ghost_rows`` (u,) and
         ``ghost_terms`` (u, m): terms on those ghosts. Returns (n, m): for each owned particle
@@ -172,9 +173,12 @@ class Migrator:
         the sums have the same bits whatever the decomposition and the order. Collective.
         """
         owned_ids = np.asarray(owned_ids, np.int64)
-        owned_terms = np.asarray(owned_terms, np.float64).reshape(len(owned_rows), -1)
-        m = owned_terms.shape[1] if owned_terms.size else np.asarray(ghost_terms).reshape(len(ghost_rows), -1).shape[1]
-        ghost_terms = np.asarray(ghost_terms, np.float64).reshape(len(ghost_rows), m)
+        owned_terms = np.asarray(owned_terms, np.float64)
+        ghost_terms = np.asarray(ghost_terms, np.float64)
+        if owned_terms.ndim != 2 or ghost_terms.ndim != 2 or owned_terms.shape[1] != ghost_terms.shape[1]:
+            raise ValueError(f"terms must be 2-D arrays (t, m) with the same m, got {owned_terms.shape} and "
+                             f"{ghost_terms.shape}")
+        m = owned_terms.shape[1]
         if len(ghost_ids) != len(self.ghost_source):
             raise ValueError(f"{len(ghost_ids)} ghost ids given, the last ghosts() returned {len(self.ghost_source)}")
         local_max = np.zeros(m)

@@ -32,6 +32,10 @@ def relaxation_rates(tau: float, collision: str, magic: float = TRT_MAGIC) -> tu
 class Fluid:
     """Populations of one subdomain. `sub`: decomposition.cartesian.Subdomain."""
 
+    # names of the pieces of a step in `laps` (the free surface books its own between them)
+    LAP_COLLIDE = "fluid: stream-collide"
+    LAP_PREPARE = "fluid: halo exchange, wall links"
+
     def __init__(self, sub, flag, bid, table, tau, collision="trt", gravity=(0.0, 0.0, 0.0),
                  dtype=np.float64, magic=TRT_MAGIC, rheology=None):
         self.sub = sub
@@ -122,10 +126,10 @@ class Fluid:
         laps = self.laps
         laps.begin()
         self.collide_runs()
-        laps.lap("fluid: stream-collide")
+        laps.lap(self.LAP_COLLIDE)
         self.parity ^= 1
         self.prepare()
-        laps.lap("fluid: halo exchange, wall links")
+        laps.lap(self.LAP_PREPARE)
 
     def clipped_cells(self) -> int:
         """Cells whose relaxation time was clipped in the last step (this rank). Local."""

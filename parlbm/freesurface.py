@@ -151,7 +151,7 @@ class FreeSurface:
         kf.interface_exchange(*common, self.joined, *fields)  # before the runs: they pull its gas slots
         laps.lap("free surface: interface exchange")
         fl.collide_runs()
-        laps.lap("fluid: stream-collide")
+        laps.lap(fl.LAP_COLLIDE)
         if self.h_tau is not None:  # the ghosts' tau of this step, for the interface cells' mean
             self.h_tau.exchange()
             laps.lap("rheology: tau halo exchange")
@@ -189,7 +189,7 @@ class FreeSurface:
         self.rebuild()
         laps.lap("free surface: runs and interface lists")
         fl.prepare()
-        laps.lap("fluid: halo exchange, wall links")
+        laps.lap(fl.LAP_PREPARE)
 
     # -- diagnostics -----------------------------------------------------------------------------
     def clipped_cells(self) -> int:

@@ -450,7 +450,7 @@ class GranularRun(Run):
         from parlbm.dem import Granular
 
         if not scene.has_particles:
-            raise UserError("the scene has neither [fluid] nor [particles]: nothing to simulate")
+            raise UserError(NOTHING_TO_SIMULATE)
         self.scene, self.comm, self.out_dir = scene, comm, out_dir
         self.units = p = LatticeParams.from_scene(scene)
         self.grid = ProcessGrid(comm, p.shape, scene.domain.periodic, scene.parallel.grid, cuts)
@@ -540,11 +540,14 @@ GRANULAR_SERIES = ["time", "step", "particle_count", "particle_kinetic_energy", 
                    "particles_removed", "imbalance", "wall_seconds"]
 
 
+NOTHING_TO_SIMULATE = "the scene has neither [fluid] nor [particles]: nothing to simulate"
+
+
 def unsupported(scene):
     """Why this build cannot run `scene` (a UserError), or None. `check` and `run` both ask,
     so they give the same verdict. Not collective."""
     if scene.fluid is None and not scene.has_particles:
-        return UserError("the scene has neither [fluid] nor [particles]: nothing to simulate")
+        return UserError(NOTHING_TO_SIMULATE)
     if scene.fluid is not None and scene.has_particles:
         return UserError("fluid-particle coupling is not available yet: a scene with [fluid] and [particles] "
                          "cannot run in this build")
@@ -593,12 +596,10 @@ def main_run(args) -> int:
         if comm.Get_rank() == 0 and not args.quiet:
             print(f"restarted from {restart.path} at step {restart.step}", flush=True)
     run.watch_stop(stop)
-    # collective: every rank takes part in the sums the banner prints
-    nparticles = run.particle_count if run.fluid is None else 0
     if comm.Get_rank() == 0 and not args.quiet:
         p = run.units
-        if run.fluid is None:
-            print(f"parlbm run {scene.name}: dry granular, {nparticles} particles on "
+        if run.fluid is None:  # particle_count: summed over the ranks when the run was built
+            print(f"parlbm run {scene.name}: dry granular, {run.particle_count} particles on "
                   f"{comm.Get_size()} rank(s), grid {list(run.grid.dims)}, DEM dt = {run.granular.dt:.4g} s, "
                   f"{run.sim.stop_step} steps; output in {out}", flush=True)
         else:

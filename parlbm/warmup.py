@@ -16,6 +16,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Two groups of about equal compile time (the free-surface kernels are the largest).
@@ -27,38 +28,29 @@ GROUPS = (
 
 
 def _run_group(scenes, workdir, threads):
-    """Start one process that runs each scene for 2 steps in turn (a shell loop)."""
-    cmds = []
+    """Run each scene of the group for 2 steps, one after the other; the output of the first
+    that fails, or None."""
+    env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
     for k, scene in enumerate(scenes):
         path = os.path.join(ROOT, scene)
         if not os.path.exists(path):
             continue
         out = os.path.join(workdir, f"{os.path.basename(scene)[:-5]}_{k}")
-        cmds.append([sys.executable, "-m", "parlbm", "run", path, "--out", out, "--steps", "2", "--quiet"])
-    env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
-    script = " && ".join(" ".join(_quote(a) for a in c) for c in cmds) or "true"
-    return subprocess.Popen(["bash", "-c", script], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-
-
-def _quote(s: str) -> str:
-    return "'" + s.replace("'", "'\\''") + "'"
+        p = subprocess.run([sys.executable, "-m", "parlbm", "run", path, "--out", out, "--steps", "2", "--quiet"],
+                           cwd=ROOT, env=env, capture_output=True, text=True)
+        if p.returncode != 0:
+            return f"{scene}: exit {p.returncode}\n{(p.stdout + p.stderr)[-3000:]}"
+    return None
 
 
 def main(argv=None) -> int:
     t0 = time.perf_counter()
     cores = os.cpu_count() or 1
-    parallel = cores >= 2
-    with tempfile.TemporaryDirectory(prefix="parlbm-warmup-") as work:
-        if parallel:
-            procs = [_run_group(g, work, max(1, cores // len(GROUPS))) for g in GROUPS]
-        else:
-            procs = [_run_group([s for g in GROUPS for s in g], work, 1)]
-        failed = []
-        for p in procs:
-            out, _ = p.communicate()
-            if p.returncode != 0:
-                failed.append(out[-3000:])
+    groups = GROUPS if cores >= 2 else [[s for g in GROUPS for s in g]]
+    threads = max(1, cores // len(groups))
+    with tempfile.TemporaryDirectory(prefix="parlbm-warmup-") as work, \
+            ThreadPoolExecutor(len(groups)) as pool:  # one process per group at a time
+        failed = [f for f in pool.map(lambda g: _run_group(g, work, threads), groups) if f]
     if failed:
         print("[warmup] compiling the kernels ahead failed (runs will compile them on first use):\n"
               + "\n".join(failed), file=sys.stderr, flush=True)
