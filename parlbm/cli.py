@@ -1,4 +1,4 @@
-"""Command line: python -m parlbm {run,check,bench,inspect,plot} ...
+"""Command line: python -m parlbm {run,check,study,bench,inspect,plot} ...
 
 Every command runs under `guarded`, which turns an exception on any rank into a prompt end
 of the whole MPI job with that rank's message (MPI_Abort), so a failure never hangs.
@@ -106,6 +106,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ranks sharing one node's memory (default: the launcher's figure, else all N)")
     c.add_argument("--out", default=None, metavar="DIR", help="check that the output folder can be written")
 
+    st = sub.add_parser("study", help="speed against accuracy: run a scene for each value of the varied keys")
+    st.add_argument("scene")
+    st.add_argument("--vary", action="append", default=[], metavar="KEY=V1,V2,...",
+                    help="a scene key and its values (TOML); several --vary combine as their product")
+    st.add_argument("--zip", action="store_true",
+                    help="vary the keys together, value by value, instead of their product")
+    st.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a key in every run")
+    st.add_argument("--metric", default="max_velocity", metavar="COLUMN[:final|max|min|mean|at=T]",
+                    help="series.csv column and reducer (default: max_velocity:final), or "
+                         "field:NAME[.x|.y|.z][:max|min|mean] over the liquid cells of the last snapshot")
+    st.add_argument("--reference", type=float, default=None, metavar="VALUE",
+                    help="the exact value of the metric: errors are against it")
+    st.add_argument("--tolerance", default="5%", metavar="REL", help="relative error accepted (default 5%%)")
+    st.add_argument("--ranks", type=int, default=1, metavar="N", help="ranks of each run (mpiexec -n N)")
+    st.add_argument("--cost", default="core_seconds", choices=("core_seconds", "wall_seconds", "step_seconds"),
+                    help="what a run costs, for the Pareto front and the recommendation (default core_seconds)")
+    st.add_argument("--timeout", type=float, default=None, metavar="SECONDS", help="wall-time limit of each run")
+    st.add_argument("--rerun-failed", action="store_true", help="run the failed runs of an earlier study again")
+    st.add_argument("--out", default=None, metavar="DIR", help="study folder (default: runs/study-<scene name>)")
+
     b = sub.add_parser("bench", help="measure memory bandwidth and MLUPS (lbm) or snapshot write bandwidth (io)")
     b.add_argument("suite", nargs="?", choices=("lbm", "io"), default="lbm",
                    help="lbm (default): MLUPS of the solver; io: snapshot write MB/s")
@@ -161,6 +181,10 @@ def _dispatch(argv) -> int:
         from parlbm.plot import main_plot
 
         return main_plot(args)
+    if args.command == "study":
+        from parlbm.study import main_study
+
+        return main_study(args)
     if args.command == "bench":
         if args.suite == "io":
             from parlbm.bench_io import main_bench_io
