@@ -1,0 +1,317 @@
+"""Fluid-particle coupling on one rank's block: particles as moving solids of the lattice
+(Ladd 1994, with Wen et al. 2014's Galilean-invariant momentum exchange), covered and
+uncovered cells with their mass book, lubrication corrections. Kernels: parlbm.kernels.coupling.
+
+The order of work in a coupled time step (lattice units, dt = 1):
+
+  1. fluid: stream-collide, swap (copy `parity` now holds the new post-collision populations);
+  2. `Coupling.map(...)` with the particle state after the last DEM update: flags and particle
+     ids of the ghosted block, the covered cells give their mass and momentum to the
+     particles, the uncovered cells are refilled, the moving links are built. Collective (a
+     halo exchange of the refill densities). When it returns True the flags changed on this
+     rank: call `fluid.rebuild()` (runs and wall links);
+  3. fluid: `prepare()` (population halo exchange, wall links), then `Coupling.fill()`
+     (moving links; it must come after the exchange, which would overwrite ghost slots);
+  4. `Coupling.forces()`: hydrodynamic force and torque on each particle for this step;
+  5. DEM sub-steps with that force.
+
+The map must come after the swap and before the halo exchange: the uncovered cells refilled
+in the interior reach the neighbours' ghosts through that exchange, and the covered cells'
+populations are read before fill overwrites their slots.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from decomposition.halo import HaloExchange
+from parlbm.flags import FLUID, PARTICLE
+from parlbm.kernels import coupling as kc
+from parlbm.lattice import Q
+from parlbm.particles import quat_matrix
+
+REFILL = {"equilibrium": kc.REFILL_EQUILIBRIUM, "neq": kc.REFILL_NEQ}
+
+# Lubrication thresholds (lattice units). Below a gap of about one cell the lattice no longer
+# resolves the film between two surfaces; Nguyen & Ladd (2002, Phys. Rev. E 66, 046708) add
+# the analytic normal force less its value at a cut-off gap of 2/3 of a cell. H_MIN bounds the
+# 1/h singularity (the DEM contact takes over at h = 0).
+LUB_H_C = 2.0 / 3.0
+LUB_H_MIN = 0.01
+
+
+class Coupling:
+    """Particles on the lattice of one block of `fluid` (parlbm.fluid.Fluid: F, flag, shape,
+    G, parity, sub). `shapes`: the parlbm.particles.ShapeTable of the particles (component
+    offsets and radii of unit volume-equivalent radius).
+
+    Options: `refill` "equilibrium" (default) or "neq" (kernels.coupling.refill);
+    `galilean` the Wen et al. momentum exchange (True) or the plain one; `impulse` adds the
+    momentum of the covered and uncovered cells to the force; `rho_wall` the density of the
+    moving bounce-back term (the reference density 1, as the fluid's moving walls).
+
+    State read by the caller after a map: `pid` (flat particle index per cell, -1 none),
+    `n_cells` / `cells` (particle cells), `n_links`, and the mass book (`book_*`).
+    """
+
+    def __init__(self, fluid, shapes, refill="equilibrium", galilean=True, impulse=True, rho_wall=1.0):
+        self.fluid = fluid
+        self.shapes = shapes
+        self.refill_mode = REFILL[refill]
+        self.galilean = bool(galilean)
+        self.impulse = bool(impulse)
+        self.rho_wall = float(rho_wall)
+        sub = fluid.sub
+        self.dims = np.array(fluid.shape, dtype=np.int64)
+        self.G = int(fluid.G)
+        self.lo = (np.asarray(sub.start, dtype=np.float64) - 1.0)
+        grid = sub.grid
+        self.period = np.array([float(n) if p else 0.0 for n, p in zip(grid.global_shape, grid.periodic)])
+        self.global_shape = np.array(grid.global_shape, dtype=np.int64)
+        self.flag_flat = fluid.flag.ravel(order="K")
+        if not np.shares_memory(self.flag_flat, fluid.flag):
+            raise ValueError("the fluid's flag field must be stored x fastest (Fortran order)")
+        G = self.G
+        self.pid = np.full(G, -1, dtype=np.int32)
+        self.stamp = np.zeros(G, dtype=np.int64)
+        self.epoch = 0
+        self.cells = np.zeros(64, dtype=np.int64)
+        self.n_cells = 0
+        self._new = np.zeros(64, dtype=np.int64)
+        self._cov = np.zeros(64, dtype=np.int64)
+        self._cov_p = np.zeros(64, dtype=np.int64)
+        self._unc = np.zeros(64, dtype=np.int64)
+        self._unc_p = np.zeros(64, dtype=np.int64)
+        self.n_cov = self.n_unc = 0
+        self.link_x = np.zeros(256, dtype=np.int64)
+        self.link_q = np.zeros(256, dtype=np.int64)
+        self.link_p = np.zeros(256, dtype=np.int64)
+        self.link_dm = np.zeros(256)
+        self.n_links = 0
+        # refill densities: a scalar ghosted field (x fastest, as F) with its halo
+        nx, ny, nz = (int(v) for v in self.dims)
+        self.rho_flat = np.zeros(G)
+        self._rho_view = self.rho_flat.reshape((1, nz, ny, nx)).transpose(0, 3, 2, 1)
+        self.halo_rho = HaloExchange(sub, self._rho_view)
+        self.np = 0
+        self.px = np.zeros((0, 3))
+        self.pv = np.zeros((0, 3))
+        self.pw = np.zeros((0, 3))
+        self._alloc_particles(0)
+        # mass book (lattice mass; this rank, interior cells): per-cell values of the last map
+        # and fill, in their fixed order, and running totals
+        self.cov_mass = np.zeros(64)
+        self.unc_mass = np.zeros(64)
+        self.book_covered = 0.0    # fluid mass handed to particles by covered cells, since the start
+        self.book_uncovered = 0.0  # fluid mass created in uncovered cells
+        self.book_links = 0.0      # fluid mass the moving links brought in
+
+    # -- set-up ------------------------------------------------------------------------
+    def _alloc_particles(self, n):
+        self.np = n
+        self.force = np.zeros((n, 3))
+        self.torque = np.zeros((n, 3))
+        self.imp_force = np.zeros((n, 3))
+        self.imp_torque = np.zeros((n, 3))
+
+    def components(self, positions, orientations, shape_ids, radii):
+        """World centres (m, 3), radii (m,) and parent index (m,) of the particles' component
+        spheres (lattice units), in particle order then component order."""
+        sh = self.shapes
+        shape_ids = np.asarray(shape_ids, dtype=np.int64)
+        counts = sh.count[shape_ids]
+        parent = np.repeat(np.arange(len(shape_ids)), counts)
+        first = np.repeat(sh.first[shape_ids], counts)
+        local = np.arange(parent.size) - np.repeat(np.cumsum(counts) - counts, counts)
+        comp = first + local
+        R = np.asarray(radii, dtype=np.float64)[parent]
+        off = sh.off[comp] * R[:, None]
+        rot = quat_matrix(np.asarray(orientations, dtype=np.float64))[parent]
+        centres = np.asarray(positions, dtype=np.float64)[parent] + np.einsum("mab,mb->ma", rot, off)
+        return centres, sh.rad[comp] * R, parent
+
+    def _images(self, centres, rad, parent):
+        """The component spheres and their periodic images whose box meets the ghosted block,
+        shifted by the periodic lengths (the kernel takes shifted centres), in component order."""
+        lo = self.lo
+        hi = self.lo + self.dims
+        shifts = []
+        for a in range(3):
+            L = self.period[a]
+            shifts.append((0.0, -L, L) if L > 0 else (0.0,))
+        out_c, out_r, out_p, out_i = [], [], [], []
+        idx = np.arange(len(rad))
+        for sx in shifts[0]:
+            for sy in shifts[1]:
+                for sz in shifts[2]:
+                    c = centres + np.array([sx, sy, sz])
+                    meet = np.all((c + rad[:, None] > lo) & (c - rad[:, None] < hi), axis=1)
+                    out_c.append(c[meet])
+                    out_r.append(rad[meet])
+                    out_p.append(parent[meet])
+                    out_i.append(idx[meet])
+        c = np.concatenate(out_c)
+        order = np.argsort(np.concatenate(out_i), kind="stable")
+        return (np.ascontiguousarray(c[order]), np.concatenate(out_r)[order],
+                np.concatenate(out_p)[order].astype(np.int64))
+
+    @staticmethod
+    def _grow(arr, n):
+        if arr.shape[0] >= n:
+            return arr
+        return np.zeros(max(int(n), 2 * arr.shape[0]), dtype=arr.dtype)
+
+    # -- each step ---------------------------------------------------------------------
+    def map(self, positions, orientations, velocities, omegas, shape_ids, radii, particle_ids=None) -> bool:
+        """Put the particles (rows 0..n-1: this rank's owned particles and ghost copies, all
+        that can reach the ghosted block) on the lattice: positions (n, 3) of the centres in
+        lattice units of the global grid, orientations (n, 4) quaternions (w, x, y, z), velocities
+        and angular velocities (n, 3) in lattice units, shape_ids (n,) into the ShapeTable,
+        radii (n,) volume-equivalent radii in cells. `particle_ids` is kept for the caller
+        (`self.ids`). Periodic images are made here.
+
+        Updates fluid.flag (PARTICLE / FLUID), `pid`, the covered cells' transfer, the refill of
+        the uncovered cells (copy `parity`), the moving links. Must run after the swap and
+        before fluid.prepare. Collective (halo exchange of the refill densities). Returns True
+        when the flags of this block changed: the caller then calls fluid.rebuild()."""
+        fl = self.fluid
+        n = len(radii)
+        if n != self.np:
+            self._alloc_particles(n)
+        self.px = np.ascontiguousarray(positions, dtype=np.float64).reshape(n, 3)
+        self.pv = np.ascontiguousarray(velocities, dtype=np.float64).reshape(n, 3)
+        self.pw = np.ascontiguousarray(omegas, dtype=np.float64).reshape(n, 3)
+        self.ids = None if particle_ids is None else np.asarray(particle_ids)
+        centres, rad, parent = self.components(positions, orientations, shape_ids, radii)
+        self.comp = (centres, rad, parent)
+        cx, cr, cp = self._images(centres, rad, parent)
+        bound = int(np.sum((np.floor(2.0 * cr) + 2.0) ** 3)) + 1
+        self._new = self._grow(self._new, bound)
+        self._cov = self._grow(self._cov, bound)
+        self._cov_p = self._grow(self._cov_p, bound)
+        self._unc = self._grow(self._unc, self.n_cells + 1)
+        self._unc_p = self._grow(self._unc_p, self.n_cells + 1)
+        self.epoch += 1
+        n_new, n_cov, n_unc = kc.map_cells(cx, cr, cp, self.lo, self.dims, self.flag_flat, self.pid, self.stamp,
+                                           self.epoch, self.cells, self.n_cells, self._new, self._cov, self._cov_p,
+                                           self._unc, self._unc_p)
+        self.cells, self._new = self._new, self.cells
+        self.n_cells, self.n_cov, self.n_unc = n_new, n_cov, n_unc
+        base = fl.parity * Q * self.G
+        # covered cells: mass to the book, momentum to the particles
+        self.imp_force[:] = 0.0
+        self.imp_torque[:] = 0.0
+        self.cov_mass = self._grow(self.cov_mass, n_cov)
+        kc.covered_transfer(fl.F, base, self.G, self.dims, self.lo, self.period, self._cov, self._cov_p, n_cov,
+                            self.px, self.cov_mass, self.imp_force, self.imp_torque)
+        # uncovered cells: neighbour densities, their ghosts, refill
+        kc.neighbour_density(fl.F, base, self.G, self.dims, self._unc, n_unc, self.flag_flat, self.stamp,
+                             self.epoch, self.rho_flat)
+        self.halo_rho.exchange()
+        self.unc_mass = self._grow(self.unc_mass, n_unc)
+        kc.refill(fl.F, base, self.G, self.dims, self.lo, self.period, self._unc, self._unc_p, n_unc,
+                  self.flag_flat, self.stamp, self.epoch, self.rho_flat, self.px, self.pv, self.pw,
+                  self.refill_mode, self.unc_mass, self.imp_force, self.imp_torque)
+        self.book_covered += math.fsum(self.cov_mass[:n_cov])
+        self.book_uncovered += math.fsum(self.unc_mass[:n_unc])
+        # links
+        m = kc.build_links(self.cells, self.n_cells, self.pid, self.flag_flat, self.dims, self.link_x,
+                           self.link_q, self.link_p)
+        if m > self.link_x.shape[0]:
+            cap = max(m, 2 * self.link_x.shape[0])
+            self.link_x = np.zeros(cap, dtype=np.int64)
+            self.link_q = np.zeros(cap, dtype=np.int64)
+            self.link_p = np.zeros(cap, dtype=np.int64)
+            self.link_dm = np.zeros(cap)
+            m = kc.build_links(self.cells, self.n_cells, self.pid, self.flag_flat, self.dims, self.link_x,
+                               self.link_q, self.link_p)
+        self.n_links = m
+        return n_cov + n_unc > 0
+
+    def fill(self):
+        """Write the moving bounce-back values into the particle slots of copy `parity`, after
+        fluid.prepare (its halo exchange writes ghost slots). Books the links' mass. Local."""
+        fl = self.fluid
+        kc.fill_moving_links(fl.F, fl.parity * Q * self.G, self.G, self.dims, self.lo, self.period, self.link_x,
+                             self.link_q, self.link_p, self.n_links, self.px, self.pv, self.pw, self.rho_wall,
+                             self.link_dm)
+        self.book_links += math.fsum(self.link_dm[:self.n_links])
+
+    def forces(self):
+        """(force, torque), (n, 3) each: the hydrodynamic force and torque (about the centre) on
+        each particle row of the last map, this rank's links (and, with `impulse`, the
+        momentum of the cells the last map covered and uncovered), lattice units (momentum per
+        step). Ghost rows hold this rank's part for the owner (Migrator.return_sums). Reads
+        copy `parity` after fill. Local."""
+        fl = self.fluid
+        kc.link_forces(fl.F, fl.parity * Q * self.G, self.G, self.dims, self.lo, self.period, self.link_x,
+                       self.link_q, self.link_p, self.n_links, self.px, self.pv, self.pw, self.galilean,
+                       self.force, self.torque)
+        if self.impulse:
+            return self.force + self.imp_force, self.torque + self.imp_torque
+        return self.force.copy(), self.torque.copy()
+
+    # -- lubrication ---------------------------------------------------------------------
+    def lubrication(self, mu, walls=None, h_c=LUB_H_C, h_min=LUB_H_MIN):
+        """Normal lubrication corrections (kernels.coupling.lubrication_pairs / _walls) for the
+        particles of the last map, (force, torque) (n, 3): between component spheres of
+        different particles and, with `walls` = (normals (k, 3) into the fluid, offsets (k,)),
+        between components and the planes n . x = d. `mu` the lattice dynamic viscosity
+        (rho nu); thresholds in cells. Pairs are counted once per rank that holds both
+        particles: the caller keeps the owner's share. Local."""
+        centres, rad, parent = self.comp
+        vel = self.pv[parent] + np.cross(self.pw[parent], self._nearest(centres - self.px[parent]))
+        force = np.zeros((self.np, 3))
+        torque = np.zeros((self.np, 3))
+        kc.lubrication_pairs(centres, rad, parent, np.ascontiguousarray(vel), self.px, self.period, float(mu),
+                             float(h_c), float(h_min), force, torque)
+        if walls is not None:
+            wn = np.ascontiguousarray(walls[0], dtype=np.float64).reshape(-1, 3)
+            wd = np.ascontiguousarray(walls[1], dtype=np.float64).reshape(-1)
+            kc.lubrication_walls(centres, rad, parent, np.ascontiguousarray(vel), self.px, self.period, wn, wd,
+                                 float(mu), float(h_c), float(h_min), force, torque)
+        return force, torque
+
+    def _nearest(self, d):
+        L = self.period
+        per = L > 0
+        out = d.copy()
+        out[:, per] -= L[per] * np.rint(d[:, per] / L[per])
+        return out
+
+    # -- diagnostics ----------------------------------------------------------------------
+    def book(self) -> float:
+        """The fluid mass the coupling added since the start (this rank): uncovered cells plus
+        moving links minus covered cells. Fluid mass now = fluid mass before the first map +
+        this, to round-off. Local."""
+        return self.book_uncovered + self.book_links - self.book_covered
+
+    def covered_cells_global(self):
+        """Global flat indices (I + Nx (J + Ny K)) and masses of the interior cells the last map
+        covered, in the kernel's order: per-cell values for an exact sum over ranks."""
+        return self._global(self._cov[:self.n_cov]), self.cov_mass[:self.n_cov].copy()
+
+    def uncovered_cells_global(self):
+        """As covered_cells_global, for the cells the last map uncovered (the refill masses)."""
+        return self._global(self._unc[:self.n_unc]), self.unc_mass[:self.n_unc].copy()
+
+    def _global(self, x):
+        nx, ny, _ = (int(v) for v in self.dims)
+        k, r = np.divmod(x, nx * ny)
+        j, i = np.divmod(r, nx)
+        lo = self.lo.astype(np.int64)
+        I, J, K = ((a + o) % n for a, o, n in zip((i, j, k), lo, self.global_shape))
+        inside = (i >= 1) & (i <= nx - 2) & (j >= 1) & (j <= ny - 2) & (k >= 1) & (k <= self.dims[2] - 2)
+        return np.where(inside, I + self.global_shape[0] * (J + self.global_shape[1] * K), -1)
+
+    def fluid_mass(self) -> float:
+        """Mass of the interior FLUID cells in copy `parity` (this rank; math.fsum). Local."""
+        fl = self.fluid
+        f = fl.copy(fl.parity)[:, 1:-1, 1:-1, 1:-1]
+        m = fl.flag[1:-1, 1:-1, 1:-1] == FLUID
+        return math.fsum(f[:, m].ravel())
+
+    def particle_cells(self) -> int:
+        """Interior particle cells of this block."""
+        return int(np.count_nonzero(self.fluid.flag[1:-1, 1:-1, 1:-1] == PARTICLE))

@@ -1,0 +1,491 @@
+"""Fluid-particle coupling kernels: mapping of particles onto the lattice, moving bounce-back
+links, momentum exchange, covered and uncovered cells, lubrication.
+
+Conventions (those of kernels.boundary and kernels.codegen):
+- F holds two population copies; population q of flat cell x of copy `base` (= 19 G copy) is
+  F[base + q G + x]; cells of the ghosted block are numbered x = i + nx (j + ny k) (x fastest).
+  The current copy holds post-collision populations f* of the fluid cells.
+- Pull streaming: fluid cell x takes population q from y = x - c_q. When y is a particle cell,
+  the slot (q, y) is written by fill_moving_links before the stream-collide pulls it.
+- Positions are in lattice units of the global grid: global cell (I, J, K) is centred at
+  (I + 1/2, J + 1/2, K + 1/2). Local cell l of the ghosted block is global cell lo + l, so
+  its centre is lo + l + 1/2 (lo = subdomain start - 1).
+- `period` (3,): the global lattice length of each periodic axis, 0 for the others. Lever
+  arms r = point - particle centre are taken as the nearest periodic image (a particle is
+  smaller than half the domain).
+- Cell flags are parlbm.flags: a mapped cell becomes PARTICLE, an uncovered one FLUID.
+Kernels are pure functions of arrays and bounds; they allocate nothing large.
+"""
+import math
+
+import numba
+import numpy as np
+
+from parlbm.flags import FLUID, INTERFACE, PARTICLE
+from parlbm.lattice import C, OPPOSITE, W
+
+_C = C.copy()
+_OPP = OPPOSITE.copy()
+_W = W.copy()
+
+
+@numba.njit(inline="always")
+def _cell_ijk(x, nx, ny):
+    k = x // (nx * ny)
+    r = x - k * nx * ny
+    j = r // nx
+    return r - j * nx, j, k
+
+
+@numba.njit(inline="always")
+def _nearest(d, period):
+    if period > 0.0:
+        return d - period * np.rint(d / period)
+    return d
+
+
+@numba.njit(inline="always")
+def _surface_velocity(p, bx, by, bz, px, pv, pw, period):
+    """(rx, ry, rz, ux, uy, uz): lever arm r = b - X_p (nearest image) and the rigid-body
+    velocity v + omega x r of particle p at point b."""
+    rx = _nearest(bx - px[p, 0], period[0])
+    ry = _nearest(by - px[p, 1], period[1])
+    rz = _nearest(bz - px[p, 2], period[2])
+    ux = pv[p, 0] + pw[p, 1] * rz - pw[p, 2] * ry
+    uy = pv[p, 1] + pw[p, 2] * rx - pw[p, 0] * rz
+    uz = pv[p, 2] + pw[p, 0] * ry - pw[p, 1] * rx
+    return rx, ry, rz, ux, uy, uz
+
+
+@numba.njit(inline="always")
+def _midpoint(x, q, nx, ny, lo):
+    """Wall point of link (x, q): half-way between the centre of fluid cell x and that of the
+    particle cell x - c_q (global lattice coordinates)."""
+    i, j, k = _cell_ijk(x, nx, ny)
+    return (lo[0] + i + 0.5 - 0.5 * _C[q, 0], lo[1] + j + 0.5 - 0.5 * _C[q, 1],
+            lo[2] + k + 0.5 - 0.5 * _C[q, 2])
+
+
+@numba.njit(cache=True)
+def map_cells(cx, cr, cp, lo, shape, flag, pid, stamp, epoch, old_cells, n_old,
+              new_cells, cov_cells, cov_p, unc_cells, unc_p):
+    """Mark the cells of the ghosted block whose centre lies strictly inside a component sphere.
+
+    Reads: cx (m, 3) component centres (global lattice coordinates; periodic images are
+    separate entries, already shifted by the caller), cr (m,) radii, cp (m,) owning particle
+    index, lo (3,) global index of local cell 0, shape (3,) ghosted shape, old_cells[:n_old]
+    (the particle cells of the previous map). Writes: flag (flat uint8), pid (flat: particle
+    index of each particle cell, -1 elsewhere), stamp (flat int64: epoch for the cells of this
+    map, -epoch for the cells it uncovered), new_cells (the particle cells now, in component
+    order then k, j, i), cov_cells/cov_p (cells that were FLUID, now PARTICLE, and their
+    particle), unc_cells/unc_p (cells of the previous map no sphere covers now, now FLUID, and
+    the particle that left them). Returns (n_new, n_cov, n_unc).
+
+    Only FLUID and PARTICLE cells are taken (walls, obstacles and, for now, free-surface
+    interface and gas cells are left alone). A cell inside two components keeps the first
+    (component order). Cost: the bounding box of each component plus the old cells.
+    Capacity: new_cells and cov_* must hold the sum of the components' box volumes (the
+    caller sizes them), unc_* n_old.
+    """
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    n_new = 0
+    n_cov = 0
+    for c in range(cx.shape[0]):
+        r = cr[c]
+        r2 = r * r
+        p = cp[c]
+        # local l is inside along axis a when |lo + l + 0.5 - x| < r
+        i0 = max(0, int(math.ceil(cx[c, 0] - r - 0.5 - lo[0])))
+        i1 = min(nx - 1, int(math.floor(cx[c, 0] + r - 0.5 - lo[0])))
+        j0 = max(0, int(math.ceil(cx[c, 1] - r - 0.5 - lo[1])))
+        j1 = min(ny - 1, int(math.floor(cx[c, 1] + r - 0.5 - lo[1])))
+        k0 = max(0, int(math.ceil(cx[c, 2] - r - 0.5 - lo[2])))
+        k1 = min(nz - 1, int(math.floor(cx[c, 2] + r - 0.5 - lo[2])))
+        for k in range(k0, k1 + 1):
+            dz = lo[2] + k + 0.5 - cx[c, 2]
+            for j in range(j0, j1 + 1):
+                dy = lo[1] + j + 0.5 - cx[c, 1]
+                for i in range(i0, i1 + 1):
+                    dx = lo[0] + i + 0.5 - cx[c, 0]
+                    if dx * dx + dy * dy + dz * dz >= r2:
+                        continue
+                    x = i + nx * (j + ny * k)
+                    if stamp[x] == epoch:
+                        continue
+                    f = flag[x]
+                    if f != FLUID and f != PARTICLE:
+                        continue
+                    stamp[x] = epoch
+                    new_cells[n_new] = x
+                    n_new += 1
+                    if f == FLUID:
+                        cov_cells[n_cov] = x
+                        cov_p[n_cov] = p
+                        n_cov += 1
+                        flag[x] = PARTICLE
+                    pid[x] = p
+    n_unc = 0
+    for t in range(n_old):
+        x = old_cells[t]
+        if stamp[x] != epoch:
+            unc_cells[n_unc] = x
+            unc_p[n_unc] = pid[x]
+            n_unc += 1
+            pid[x] = -1
+            flag[x] = FLUID
+            stamp[x] = -epoch
+    return n_new, n_cov, n_unc
+
+
+@numba.njit(cache=True)
+def build_links(cells, n_cells, pid, flag, shape, link_x, link_q, link_p):
+    """Moving bounce-back links: for each particle cell y = cells[t] and direction q whose cell
+    x = y + c_q is an interior FLUID or INTERFACE cell, the link (x, q, pid[y]): x pulls q from
+    the particle slot (q, y). Order: particle cells in list order, then q. Writes link_x,
+    link_q, link_p up to their capacity; returns the number of links (more than the capacity:
+    grow the arrays and call again)."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    cap = link_x.shape[0]
+    m = 0
+    for t in range(n_cells):
+        y = cells[t]
+        i, j, k = _cell_ijk(y, nx, ny)
+        p = pid[y]
+        for q in range(1, 19):
+            ii = i + _C[q, 0]
+            jj = j + _C[q, 1]
+            kk = k + _C[q, 2]
+            if ii < 1 or ii > nx - 2 or jj < 1 or jj > ny - 2 or kk < 1 or kk > nz - 2:
+                continue
+            x = ii + nx * (jj + ny * kk)
+            f = flag[x]
+            if f != FLUID and f != INTERFACE:
+                continue
+            if m < cap:
+                link_x[m] = x
+                link_q[m] = q
+                link_p[m] = p
+            m += 1
+    return m
+
+
+@numba.njit(cache=True)
+def fill_moving_links(F, base, G, shape, lo, period, link_x, link_q, link_p, n_links, px, pv, pw, rho_w,
+                      link_dm):
+    """Moving bounce-back (Ladd 1994): the particle slot (q, x - c_q) of copy `base` gets
+
+        f_q(x, t + 1) = f*_qb(x, t) + 6 w_q rho_w (c_q . u_b)
+
+    (= f*_qb - 2 w_qb rho_w (c_qb . u_b) / c_s^2, qb = opposite of q), with u_b = v + omega x
+    (x_b - X) the particle's velocity at the link midpoint x_b. Reads F (the fluid cells'
+    f*), px, pv, pw (n, 3): centre, velocity, angular velocity. Writes the slots and
+    link_dm[l] = the slot value minus f*_qb(x): the mass the next streaming moves from the
+    particle into the fluid through link l (exact in floating point: Sterbenz). Each slot
+    belongs to one link: the order does not matter."""
+    nx, ny = shape[0], shape[1]
+    sy = nx
+    sz = nx * ny
+    for l in range(n_links):
+        x = link_x[l]
+        q = link_q[l]
+        p = link_p[l]
+        bx, by, bz = _midpoint(x, q, nx, ny, lo)
+        rx, ry, rz, ux, uy, uz = _surface_velocity(p, bx, by, bz, px, pv, pw, period)
+        cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
+        fin = F[base + _OPP[q] * G + x]
+        val = fin + 6.0 * _W[q] * rho_w * cu
+        F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)] = val
+        link_dm[l] = val - fin
+
+
+@numba.njit(cache=True)
+def link_forces(F, base, G, shape, lo, period, link_x, link_q, link_p, n_links, px, pv, pw, galilean,
+                force, torque):
+    """Momentum exchange on the moving links, per particle: force (n, 3) and torque (n, 3),
+    zeroed first, then accumulated in link order (deterministic on one rank).
+
+    With f_in = f*_qb(x) (leaving fluid cell x into the particle along c_qb) and f_out = the
+    slot value f_q(x, t + 1) (coming back along c_q = -c_qb), each link gives (Wen et al.
+    2014, Galilean invariant, `galilean` true):
+
+        dF = f_in (c_qb - u_b) - f_out (c_q - u_b) = (f_in + f_out) c_qb - (f_in - f_out) u_b
+
+    or, `galilean` false, the plain momentum exchange (f_in + f_out) c_qb (Ladd 1994). Torque
+    dT = (x_b - X) x dF. The force is the one the fluid exerts on the particle in one time
+    step (lattice units). Reads F copy `base` after fill_moving_links."""
+    nx, ny = shape[0], shape[1]
+    sy = nx
+    sz = nx * ny
+    force[:] = 0.0
+    torque[:] = 0.0
+    for l in range(n_links):
+        x = link_x[l]
+        q = link_q[l]
+        p = link_p[l]
+        qb = _OPP[q]
+        bx, by, bz = _midpoint(x, q, nx, ny, lo)
+        rx, ry, rz, ux, uy, uz = _surface_velocity(p, bx, by, bz, px, pv, pw, period)
+        fin = F[base + qb * G + x]
+        fout = F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)]
+        s = fin + fout
+        fx = s * _C[qb, 0]
+        fy = s * _C[qb, 1]
+        fz = s * _C[qb, 2]
+        if galilean:
+            d = fin - fout
+            fx -= d * ux
+            fy -= d * uy
+            fz -= d * uz
+        force[p, 0] += fx
+        force[p, 1] += fy
+        force[p, 2] += fz
+        torque[p, 0] += ry * fz - rz * fy
+        torque[p, 1] += rz * fx - rx * fz
+        torque[p, 2] += rx * fy - ry * fx
+
+
+@numba.njit(cache=True)
+def covered_transfer(F, base, G, shape, lo, period, cells, cell_p, n, px, mass, impulse, impulse_torque):
+    """Cells just covered by a particle give it their fluid: mass[t] = sum_q f*_q of cell
+    cells[t] (the fluid mass it leaves, for the mass book), and its momentum sum_q f*_q c_q is
+    added to impulse[cell_p[t]] (and (x - X) x that to impulse_torque). Interior cells only
+    (a ghost cell is its owner's: mass 0, no momentum). Reads F copy `base` before the slots
+    of the new links are filled. impulse and impulse_torque are not zeroed here."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    for t in range(n):
+        x = cells[t]
+        i, j, k = _cell_ijk(x, nx, ny)
+        if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
+            mass[t] = 0.0
+            continue
+        rho = 0.0
+        jx = 0.0
+        jy = 0.0
+        jz = 0.0
+        for q in range(19):
+            f = F[base + q * G + x]
+            rho += f
+            jx += f * _C[q, 0]
+            jy += f * _C[q, 1]
+            jz += f * _C[q, 2]
+        mass[t] = rho
+        p = cell_p[t]
+        rx = _nearest(lo[0] + i + 0.5 - px[p, 0], period[0])
+        ry = _nearest(lo[1] + j + 0.5 - px[p, 1], period[1])
+        rz = _nearest(lo[2] + k + 0.5 - px[p, 2], period[2])
+        impulse[p, 0] += jx
+        impulse[p, 1] += jy
+        impulse[p, 2] += jz
+        impulse_torque[p, 0] += ry * jz - rz * jy
+        impulse_torque[p, 1] += rz * jx - rx * jz
+        impulse_torque[p, 2] += rx * jy - ry * jx
+
+
+@numba.njit(inline="always")
+def _usable(flag, stamp, epoch, n):
+    """Neighbour n was fluid before this map and still is (not covered, not just uncovered)."""
+    return flag[n] == FLUID and stamp[n] != -epoch
+
+
+@numba.njit(cache=True)
+def neighbour_density(F, base, G, shape, cells, n, flag, stamp, epoch, rho_field):
+    """For each uncovered cell cells[t] (interior or ghost), rho_field[y] = sum_q f*_q(y) for
+    each of its neighbours y that is an interior cell and usable (fluid before and after
+    this map). The caller then exchanges rho_field's ghosts, so that refill reads the same
+    neighbour densities on any decomposition (a ghost's populations are only those that
+    stream into the block). Reads F copy `base`."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    sy = nx
+    sz = nx * ny
+    for t in range(n):
+        x = cells[t]
+        i, j, k = _cell_ijk(x, nx, ny)
+        for q in range(1, 19):
+            ii = i + _C[q, 0]
+            jj = j + _C[q, 1]
+            kk = k + _C[q, 2]
+            if ii < 1 or ii > nx - 2 or jj < 1 or jj > ny - 2 or kk < 1 or kk > nz - 2:
+                continue
+            y = x + _C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz
+            if not _usable(flag, stamp, epoch, y):
+                continue
+            rho = 0.0
+            for a in range(19):
+                rho += F[base + a * G + y]
+            rho_field[y] = rho
+
+
+REFILL_EQUILIBRIUM = 0
+REFILL_NEQ = 1
+
+
+@numba.njit(cache=True)
+def refill(F, base, G, shape, lo, period, cells, cell_p, n, flag, stamp, epoch, rho_field, px, pv, pw, mode,
+           mass, impulse, impulse_torque):
+    """Populations of the cells a particle just uncovered (interior ones; a ghost gets its
+    owner's values from the next halo exchange), in copy `base`:
+
+      mode REFILL_EQUILIBRIUM: f_q = f_eq_q(rho, u_b), with rho the mean density (rho_field,
+        see neighbour_density) of the usable neighbours, 1 without any, and u_b = v + omega x
+        (x - X) the surface velocity of the particle that left the cell, at its centre;
+      mode REFILL_NEQ: the same plus the non-equilibrium part f*_q - f_eq_q(rho_n, u_n) of the
+        interior usable neighbour n most aligned with the outward normal (x - X) (lowest q on a
+        tie; none: equilibrium only). Taken from the post-collision populations of n, as the
+        refilled cell's are post-collision ones (Guo, Zheng & Shi's non-equilibrium
+        extrapolation). Only interior neighbours hold all 19 populations, so at a block face
+        this can choose differently on another decomposition.
+
+    mass[t] = sum_q f_q (the fluid mass the cell brings, for the mass book; 0 for a ghost).
+    The momentum sum_q f_q c_q is taken from impulse[cell_p[t]] (and its moment from
+    impulse_torque). Reads flag, stamp (uncovered cells: -epoch), rho_field (exchanged)."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    sy = nx
+    sz = nx * ny
+    for t in range(n):
+        x = cells[t]
+        i, j, k = _cell_ijk(x, nx, ny)
+        if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
+            mass[t] = 0.0
+            continue
+        p = cell_p[t]
+        rx, ry, rz, ux, uy, uz = _surface_velocity(p, lo[0] + i + 0.5, lo[1] + j + 0.5, lo[2] + k + 0.5,
+                                                   px, pv, pw, period)
+        rsum = 0.0
+        cnt = 0
+        best = -1
+        best_dot = -1e300
+        for q in range(1, 19):
+            ii = i + _C[q, 0]
+            jj = j + _C[q, 1]
+            kk = k + _C[q, 2]
+            if ii < 0 or ii > nx - 1 or jj < 0 or jj > ny - 1 or kk < 0 or kk > nz - 1:
+                continue
+            y = x + _C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz
+            if not _usable(flag, stamp, epoch, y):
+                continue
+            rsum += rho_field[y]
+            cnt += 1
+            if ii >= 1 and ii <= nx - 2 and jj >= 1 and jj <= ny - 2 and kk >= 1 and kk <= nz - 2:
+                dot = (_C[q, 0] * rx + _C[q, 1] * ry + _C[q, 2] * rz) / math.sqrt(
+                    _C[q, 0] * _C[q, 0] + _C[q, 1] * _C[q, 1] + _C[q, 2] * _C[q, 2])
+                if dot > best_dot:
+                    best_dot = dot
+                    best = y
+        rho = rsum / cnt if cnt > 0 else 1.0
+        usq = 1.5 * (ux * ux + uy * uy + uz * uz)
+        nrho = 0.0
+        nux = nuy = nuz = nusq = 0.0
+        use_neq = mode == REFILL_NEQ and best >= 0
+        if use_neq:
+            jx = 0.0
+            jy = 0.0
+            jz = 0.0
+            for a in range(19):
+                f = F[base + a * G + best]
+                nrho += f
+                jx += f * _C[a, 0]
+                jy += f * _C[a, 1]
+                jz += f * _C[a, 2]
+            nux = jx / nrho
+            nuy = jy / nrho
+            nuz = jz / nrho
+            nusq = 1.5 * (nux * nux + nuy * nuy + nuz * nuz)
+        m = 0.0
+        mx = 0.0
+        my = 0.0
+        mz = 0.0
+        for a in range(19):
+            cu = _C[a, 0] * ux + _C[a, 1] * uy + _C[a, 2] * uz
+            f = _W[a] * rho * (1.0 + 3.0 * cu + 4.5 * cu * cu - usq)
+            if use_neq:
+                cn = _C[a, 0] * nux + _C[a, 1] * nuy + _C[a, 2] * nuz
+                f += F[base + a * G + best] - _W[a] * nrho * (1.0 + 3.0 * cn + 4.5 * cn * cn - nusq)
+            F[base + a * G + x] = f
+            m += f
+            mx += f * _C[a, 0]
+            my += f * _C[a, 1]
+            mz += f * _C[a, 2]
+        mass[t] = m
+        impulse[p, 0] -= mx
+        impulse[p, 1] -= my
+        impulse[p, 2] -= mz
+        impulse_torque[p, 0] -= ry * mz - rz * my
+        impulse_torque[p, 1] -= rz * mx - rx * mz
+        impulse_torque[p, 2] -= rx * my - ry * mx
+
+
+@numba.njit(cache=True)
+def lubrication_pairs(cx, cr, cpar, cv, px, period, mu, h_c, h_min, force, torque):
+    """Normal lubrication correction between component spheres a, b of different particles
+    whose gap h = |x_b - x_a| - r_a - r_b is below h_c (Nguyen & Ladd 2002; REFERENCES.md):
+
+        F_a = -6 pi mu (r_a r_b / (r_a + r_b))^2 (1/h' - 1/h_c) ((v_a - v_b) . n) n,  F_b = -F_a
+
+    with n the unit vector from a to b, v the component velocities (rigid-body velocity of the
+    parent at the component centre), h' = max(h, h_min) (the cut-off against the 1/h
+    singularity; contacts, h < 0, take h_min too). The lattice resolves the lubrication
+    force down to gaps of about one cell; the correction adds the part it misses below h_c.
+    Accumulated (not zeroed) into force/torque of the parents cpar (torque about the parent
+    centre px). All pairs: O(m^2), for the few components of one block's neighbourhood."""
+    m = cx.shape[0]
+    for a in range(m):
+        for b in range(a + 1, m):
+            pa = cpar[a]
+            pb = cpar[b]
+            if pa == pb:
+                continue
+            dx = _nearest(cx[b, 0] - cx[a, 0], period[0])
+            dy = _nearest(cx[b, 1] - cx[a, 1], period[1])
+            dz = _nearest(cx[b, 2] - cx[a, 2], period[2])
+            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+            h = dist - cr[a] - cr[b]
+            if h >= h_c or dist == 0.0:
+                continue
+            he = max(h, h_min)
+            nx = dx / dist
+            ny = dy / dist
+            nz = dz / dist
+            vn = (cv[a, 0] - cv[b, 0]) * nx + (cv[a, 1] - cv[b, 1]) * ny + (cv[a, 2] - cv[b, 2]) * nz
+            rr = cr[a] * cr[b] / (cr[a] + cr[b])
+            s = -6.0 * math.pi * mu * rr * rr * (1.0 / he - 1.0 / h_c) * vn
+            fx = s * nx
+            fy = s * ny
+            fz = s * nz
+            _add_force(pa, fx, fy, fz, cx[a], px, period, force, torque)
+            _add_force(pb, -fx, -fy, -fz, cx[b], px, period, force, torque)
+
+
+@numba.njit(inline="always")
+def _add_force(p, fx, fy, fz, at, px, period, force, torque):
+    rx = _nearest(at[0] - px[p, 0], period[0])
+    ry = _nearest(at[1] - px[p, 1], period[1])
+    rz = _nearest(at[2] - px[p, 2], period[2])
+    force[p, 0] += fx
+    force[p, 1] += fy
+    force[p, 2] += fz
+    torque[p, 0] += ry * fz - rz * fy
+    torque[p, 1] += rz * fx - rx * fz
+    torque[p, 2] += rx * fy - ry * fx
+
+
+@numba.njit(cache=True)
+def lubrication_walls(cx, cr, cpar, cv, px, period, wall_n, wall_d, mu, h_c, h_min, force, torque):
+    """Normal lubrication correction between component spheres and plane walls n . x = d
+    (wall_n (k, 3) unit normals pointing into the fluid, wall_d (k,)): gap h = n . x_a - d - r_a,
+    and for h < h_c
+
+        F_a = -6 pi mu r_a^2 (1/h' - 1/h_c) (v_a . n) n,   h' = max(h, h_min)
+
+    (the pair formula with r_b -> infinity). Accumulated into force/torque of the parents."""
+    for a in range(cx.shape[0]):
+        for w in range(wall_n.shape[0]):
+            nx = wall_n[w, 0]
+            ny = wall_n[w, 1]
+            nz = wall_n[w, 2]
+            h = nx * cx[a, 0] + ny * cx[a, 1] + nz * cx[a, 2] - wall_d[w] - cr[a]
+            if h >= h_c:
+                continue
+            he = max(h, h_min)
+            vn = cv[a, 0] * nx + cv[a, 1] * ny + cv[a, 2] * nz
+            s = -6.0 * math.pi * mu * cr[a] * cr[a] * (1.0 / he - 1.0 / h_c) * vn
+            _add_force(cpar[a], s * nx, s * ny, s * nz, cx[a], px, period, force, torque)
