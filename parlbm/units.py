@@ -52,6 +52,12 @@ MACH_WARN = 0.2
 # flow, over 5% it distorts the pressure and the free-surface mass noticeably.
 HYDRO_MAX = 0.2
 HYDRO_WARN = 0.05
+# Cell Reynolds number u_lattice / nu_lattice (the characteristic velocity over the lattice
+# viscosity): above it the grid does not resolve the viscous scale. Measured on a Taylor-Green
+# vortex (32 x 32 cells, tests/test_stability_extremes.py): TRT (Lambda = 3/16) blew up at every
+# Re_cell >= 100 tried with u >= 0.1 (and at >= 150 with u = 0.05), stayed stable at 30-75;
+# BGK stayed stable up to Re_cell 510 with its decay rate off by 4% (Re_cell 100) to 24% (510).
+CELL_RE_WARN = 90.0
 
 ITEMSIZE = {"float64": 8, "float32": 4}
 # Per cell: 19 populations x 2 copies (streaming source and destination) x itemsize,
@@ -282,6 +288,12 @@ def assess(params: LatticeParams, scene) -> list[Verdict]:
         if params.tau < fluid.tau_min or params.tau > fluid.tau_max:
             out.append(Verdict("warn", "tau", f"reference tau = {params.tau:.6g} is outside [fluid.tau_min, fluid.tau_max]"
                                               f" = [{fluid.tau_min:g}, {fluid.tau_max:g}]: the viscosity will be clipped"))
+    elif fluid.les is not None and not fluid.tau_min <= params.tau <= fluid.tau_max:
+        # LES: the local tau (molecular plus eddy) is clipped to [tau_min, tau_max] like a rheology's
+        bound = "fluid.tau_min" if params.tau < fluid.tau_min else "fluid.tau_max"
+        out.append(Verdict("warn", "tau", f"tau = {params.tau:.6g} is outside [fluid.tau_min, fluid.tau_max] = "
+                                          f"[{fluid.tau_min:g}, {fluid.tau_max:g}]: with LES the relaxation time is "
+                                          f"clipped, so the fluid runs at {bound} instead; set {bound} to admit it"))
     m, u, U = params.mach, params.u_lattice, params.velocity_scale
     detail = f"(u_lattice = U dt/dx = {u:.3g}, U = {U:.3g} m/s)"
     if m > MACH_MAX:
@@ -304,6 +316,20 @@ def assess(params: LatticeParams, scene) -> list[Verdict]:
         elif mw > MACH_WARN:
             out.append(Verdict("warn", key, f"{key}: wall velocity is lattice Mach {mw:.3g}, above {MACH_WARN:g}: "
                                             "lower time.dt"))
+    re_cell = u / params.nu_lattice if params.nu_lattice else math.inf
+    if re_cell > CELL_RE_WARN:
+        out.append(Verdict("warn", "cell_reynolds", (
+            f"cell Reynolds number u_lattice / nu_lattice = {re_cell:.3g} is above {CELL_RE_WARN:g} {detail}: "
+            "the grid does not resolve the viscous scale; expect a blow-up with TRT and a viscosity error of "
+            "several percent with BGK; refine dx, or raise the viscosity")))
+    g_per = [gi for gi, per in zip(params.gravity_lattice, scene.domain.periodic) if per]
+    if scene.free_surface and any(g_per):
+        fall = _norm(g_per) * params.steps  # lattice speed of a free fall through time.end
+        if fall * math.sqrt(3.0) > MACH_MAX:
+            out.append(Verdict("warn", "gravity", (
+                f"gravity along a periodic axis: liquid falling freely along it for time.end would reach lattice "
+                f"Mach {fall * math.sqrt(3.0):.3g} (limit {MACH_MAX:g}); unless walls or friction hold it, the run "
+                "stops when it runs away: shorten time.end, lower time.dt, or close that axis")))
     h = 3.0 * _norm(params.gravity_lattice) * params.hydrostatic_cells
     detail = f"(H = {params.hydrostatic_cells:.6g} cells along gravity)"
     if h > HYDRO_MAX:
