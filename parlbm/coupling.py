@@ -79,15 +79,16 @@ class Coupling:
         self.cells = np.zeros(64, dtype=np.int64)
         self.n_cells = 0
         self._new = np.zeros(64, dtype=np.int64)
+        self.surf = np.zeros(64, dtype=np.int64)  # the particle cells that can have links
+        self.surf_ijk = np.zeros((64, 3), dtype=np.int64)
+        self.surf_r = np.zeros((64, 3))
+        self.n_surf = 0
         self._cov = np.zeros(64, dtype=np.int64)
         self._cov_p = np.zeros(64, dtype=np.int64)
         self._unc = np.zeros(64, dtype=np.int64)
         self._unc_p = np.zeros(64, dtype=np.int64)
         self.n_cov = self.n_unc = 0
-        self.link_x = np.zeros(256, dtype=np.int64)
-        self.link_q = np.zeros(256, dtype=np.int64)
-        self.link_p = np.zeros(256, dtype=np.int64)
-        self.link_dm = np.zeros(256)
+        self._alloc_links(256)
         self.n_links = 0
         # refill densities: a scalar ghosted field (x fastest, as F) with its halo
         nx, ny, nz = (int(v) for v in self.dims)
@@ -106,6 +107,7 @@ class Coupling:
         self.book_covered = 0.0    # fluid mass handed to particles by covered cells, since the start
         self.book_uncovered = 0.0  # fluid mass created in uncovered cells
         self.book_links = 0.0      # fluid mass the moving links brought in
+        self.book_links_fixed = 0  # the same in units of 2^-kernels.coupling.MASS_EXP (exact over ranks)
 
     # -- set-up ------------------------------------------------------------------------
     def _alloc_particles(self, n):
@@ -133,14 +135,16 @@ class Coupling:
 
     def _images(self, centres, rad, parent):
         """The component spheres and their periodic images whose box meets the ghosted block,
-        shifted by the periodic lengths (the kernel takes shifted centres), in component order."""
+        shifted by the periodic lengths (the kernel takes shifted centres), in component order:
+        centres, radii, parents and offsets from the parent's centre."""
+        offset = centres - self.px[parent]
         lo = self.lo
         hi = self.lo + self.dims
         shifts = []
         for a in range(3):
             L = self.period[a]
             shifts.append((0.0, -L, L) if L > 0 else (0.0,))
-        out_c, out_r, out_p, out_i = [], [], [], []
+        out_c, out_r, out_p, out_i, out_o = [], [], [], [], []
         idx = np.arange(len(rad))
         for sx in shifts[0]:
             for sy in shifts[1]:
@@ -151,16 +155,17 @@ class Coupling:
                     out_r.append(rad[meet])
                     out_p.append(parent[meet])
                     out_i.append(idx[meet])
+                    out_o.append(offset[meet])
         c = np.concatenate(out_c)
         order = np.argsort(np.concatenate(out_i), kind="stable")
         return (np.ascontiguousarray(c[order]), np.concatenate(out_r)[order],
-                np.concatenate(out_p)[order].astype(np.int64))
+                np.concatenate(out_p)[order].astype(np.int64), np.ascontiguousarray(np.concatenate(out_o)[order]))
 
     @staticmethod
     def _grow(arr, n):
         if arr.shape[0] >= n:
             return arr
-        return np.zeros(max(int(n), 2 * arr.shape[0]), dtype=arr.dtype)
+        return np.zeros((max(int(n), 2 * arr.shape[0]),) + arr.shape[1:], dtype=arr.dtype)
 
     # -- each step ---------------------------------------------------------------------
     def map(self, positions, orientations, velocities, omegas, shape_ids, radii, particle_ids=None) -> bool:
@@ -185,17 +190,20 @@ class Coupling:
         self.ids = None if particle_ids is None else np.asarray(particle_ids)
         centres, rad, parent = self.components(positions, orientations, shape_ids, radii)
         self.comp = (centres, rad, parent)
-        cx, cr, cp = self._images(centres, rad, parent)
+        cx, cr, cp, co = self._images(centres, rad, parent)
         bound = int(np.sum((np.floor(2.0 * cr) + 2.0) ** 3)) + 1
         self._new = self._grow(self._new, bound)
+        self.surf = self._grow(self.surf, bound)
+        self.surf_ijk = self._grow(self.surf_ijk, bound)
+        self.surf_r = self._grow(self.surf_r, bound)
         self._cov = self._grow(self._cov, bound)
         self._cov_p = self._grow(self._cov_p, bound)
         self._unc = self._grow(self._unc, self.n_cells + 1)
         self._unc_p = self._grow(self._unc_p, self.n_cells + 1)
         self.epoch += 1
-        n_new, n_cov, n_unc = kc.map_cells(cx, cr, cp, self.lo, self.dims, self.flag_flat, self.pid, self.stamp,
-                                           self.epoch, self.cells, self.n_cells, self._new, self._cov, self._cov_p,
-                                           self._unc, self._unc_p)
+        n_new, self.n_surf, n_cov, n_unc = kc.map_cells(
+            cx, cr, cp, co, self.lo, self.dims, self.flag_flat, self.pid, self.stamp, self.epoch, self.cells,
+            self.n_cells, self._new, self.surf, self.surf_ijk, self.surf_r, self._cov, self._cov_p, self._unc, self._unc_p)
         self.cells, self._new = self._new, self.cells
         self.n_cells, self.n_cov, self.n_unc = n_new, n_cov, n_unc
         base = fl.parity * Q * self.G
@@ -213,44 +221,56 @@ class Coupling:
         kc.refill(fl.F, base, self.G, self.dims, self.lo, self.period, self._unc, self._unc_p, n_unc,
                   self.flag_flat, self.stamp, self.epoch, self.rho_flat, self.px, self.pv, self.pw,
                   self.refill_mode, self.unc_mass, self.imp_force, self.imp_torque)
-        self.book_covered += math.fsum(self.cov_mass[:n_cov])
-        self.book_uncovered += math.fsum(self.unc_mass[:n_unc])
+        self.book_covered += float(np.sum(self.cov_mass[:n_cov]))
+        self.book_uncovered += float(np.sum(self.unc_mass[:n_unc]))
         # links
-        m = kc.build_links(self.cells, self.n_cells, self.pid, self.flag_flat, self.dims, self.link_x,
-                           self.link_q, self.link_p)
+        m = self._build_links()
         if m > self.link_x.shape[0]:
-            cap = max(m, 2 * self.link_x.shape[0])
-            self.link_x = np.zeros(cap, dtype=np.int64)
-            self.link_q = np.zeros(cap, dtype=np.int64)
-            self.link_p = np.zeros(cap, dtype=np.int64)
-            self.link_dm = np.zeros(cap)
-            m = kc.build_links(self.cells, self.n_cells, self.pid, self.flag_flat, self.dims, self.link_x,
-                               self.link_q, self.link_p)
+            self._alloc_links(max(m, 2 * self.link_x.shape[0]))
+            m = self._build_links()
         self.n_links = m
         return n_cov + n_unc > 0
 
+    def _alloc_links(self, cap):
+        self.link_x = np.zeros(cap, dtype=np.int64)
+        self.link_q = np.zeros(cap, dtype=np.int8)
+        self.link_t = np.zeros(cap, dtype=np.int32)
+
+    def _build_links(self):
+        return kc.build_links(self.surf, self.surf_ijk, self.n_surf, self.flag_flat, self.dims, self.link_x,
+                              self.link_q, self.link_t)
+
+    def _link_args(self):
+        return (self.link_x, self.link_q, self.link_t, self.n_links, self.surf, self.surf_r, self.pid, self.pv,
+                self.pw)
+
     def fill(self):
         """Write the moving bounce-back values into the particle slots of copy `parity`, after
-        fluid.prepare (its halo exchange writes ghost slots). Books the links' mass. Local."""
+        fluid.prepare (its halo exchange writes ghost slots), and compute the links' force and
+        torque in the same pass (kernels.coupling.fill_and_force). Books the links' mass. Local."""
         fl = self.fluid
-        kc.fill_moving_links(fl.F, fl.parity * Q * self.G, self.G, self.dims, self.lo, self.period, self.link_x,
-                             self.link_q, self.link_p, self.n_links, self.px, self.pv, self.pw, self.rho_wall,
-                             self.link_dm)
-        self.book_links += math.fsum(self.link_dm[:self.n_links])
+        dm, hi, lo = kc.fill_and_force(fl.F, fl.parity * Q * self.G, self.G, self.dims, *self._link_args(),
+                                       self.rho_wall, self.galilean, self.force, self.torque)
+        self.book_links += dm
+        self.book_links_fixed += (int(hi) << 26) + int(lo)
 
     def forces(self):
         """(force, torque), (n, 3) each: the hydrodynamic force and torque (about the centre) on
-        each particle row of the last map, this rank's links (and, with `impulse`, the
-        momentum of the cells the last map covered and uncovered), lattice units (momentum per
-        step). Ghost rows hold this rank's part for the owner (Migrator.return_sums). Reads
-        copy `parity` after fill. Local."""
-        fl = self.fluid
-        kc.link_forces(fl.F, fl.parity * Q * self.G, self.G, self.dims, self.lo, self.period, self.link_x,
-                       self.link_q, self.link_p, self.n_links, self.px, self.pv, self.pw, self.galilean,
-                       self.force, self.torque)
+        each particle row of the last map, from this rank's links as the last fill found them
+        (and, with `impulse`, the momentum of the cells the last map covered and uncovered),
+        lattice units (momentum per step). Ghost rows hold this rank's part for the owner
+        (Migrator.return_sums). Local."""
         if self.impulse:
             return self.force + self.imp_force, self.torque + self.imp_torque
         return self.force.copy(), self.torque.copy()
+
+    def link_forces(self):
+        """The links' force and torque recomputed from copy `parity` (kernels.link_forces), e.g.
+        after the fluid changed the slots' sources. Local."""
+        fl = self.fluid
+        f, t = np.zeros_like(self.force), np.zeros_like(self.torque)
+        kc.link_forces(fl.F, fl.parity * Q * self.G, self.G, self.dims, *self._link_args(), self.galilean, f, t)
+        return f, t
 
     # -- lubrication ---------------------------------------------------------------------
     def lubrication(self, mu, walls=None, h_c=LUB_H_C, h_min=LUB_H_MIN):

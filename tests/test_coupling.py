@@ -150,10 +150,11 @@ def test_block_edge_two_blocks():
         G = int(np.prod(shape))
         flag = np.full(G, FLUID, np.uint8)
         pid = np.full(G, -1, np.int32)
-        buf = [np.zeros(4000, np.int64) for _ in range(6)]
+        buf = [np.zeros(4000, np.int64) for _ in range(7)]
         # periodic y and z images are not needed here: the sphere stays inside along them
-        kc.map_cells(x, r, np.array([0]), (sub.start - 1).astype(float), shape, flag, pid, np.zeros(G, np.int64),
-                     1, buf[0], 0, *buf[1:])
+        kc.map_cells(x, r, np.array([0]), np.zeros((1, 3)), (sub.start - 1).astype(float), shape, flag, pid,
+                     np.zeros(G, np.int64), 1, buf[0], 0, buf[1], buf[2], np.zeros((4000, 3), np.int64),
+                     np.zeros((4000, 3)), *buf[3:])
         return sub, flag.reshape(tuple(shape), order="F")
 
     one, f1 = mapped(0, 1)

@@ -22,6 +22,7 @@ import numba
 import numpy as np
 
 from parlbm.flags import FLUID, INTERFACE, PARTICLE
+from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
 
 _C = C.copy()
@@ -57,29 +58,25 @@ def _surface_velocity(p, bx, by, bz, px, pv, pw, period):
     return rx, ry, rz, ux, uy, uz
 
 
-@numba.njit(inline="always")
-def _midpoint(x, q, nx, ny, lo):
-    """Wall point of link (x, q): half-way between the centre of fluid cell x and that of the
-    particle cell x - c_q (global lattice coordinates)."""
-    i, j, k = _cell_ijk(x, nx, ny)
-    return (lo[0] + i + 0.5 - 0.5 * _C[q, 0], lo[1] + j + 0.5 - 0.5 * _C[q, 1],
-            lo[2] + k + 0.5 - 0.5 * _C[q, 2])
-
-
 @numba.njit(cache=True)
-def map_cells(cx, cr, cp, lo, shape, flag, pid, stamp, epoch, old_cells, n_old,
-              new_cells, cov_cells, cov_p, unc_cells, unc_p):
+def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_old,
+              new_cells, surf_cells, surf_ijk, surf_r, cov_cells, cov_p, unc_cells, unc_p):
     """Mark the cells of the ghosted block whose centre lies strictly inside a component sphere.
 
     Reads: cx (m, 3) component centres (global lattice coordinates; periodic images are
     separate entries, already shifted by the caller), cr (m,) radii, cp (m,) owning particle
-    index, lo (3,) global index of local cell 0, shape (3,) ghosted shape, old_cells[:n_old]
+    index, co (m, 3) the component's offset from its particle's centre, lo (3,) global index of local cell 0, shape (3,) ghosted shape, old_cells[:n_old]
     (the particle cells of the previous map). Writes: flag (flat uint8), pid (flat: particle
     index of each particle cell, -1 elsewhere), stamp (flat int64: epoch for the cells of this
     map, -epoch for the cells it uncovered), new_cells (the particle cells now, in component
-    order then k, j, i), cov_cells/cov_p (cells that were FLUID, now PARTICLE, and their
-    particle), unc_cells/unc_p (cells of the previous map no sphere covers now, now FLUID, and
-    the particle that left them). Returns (n_new, n_cov, n_unc).
+    order then k, j, i), surf_cells (those of them that may have a neighbour outside the
+    particle: centre at least r - sqrt 2 from the centre of the component that took the
+    cell; deeper ones have all 18 neighbours inside that component) with their local (i, j,
+    k) in surf_ijk and their centre relative to the particle's centre in surf_r (the image the
+    component belongs to: no wrap needed), cov_cells/cov_p (cells
+    that were FLUID, now PARTICLE, and their particle), unc_cells/unc_p (cells of the
+    previous map no sphere covers now, now FLUID, and the particle that left them). Returns
+    (n_new, n_surf, n_cov, n_unc).
 
     Only FLUID and PARTICLE cells are taken (walls, obstacles and, for now, free-surface
     interface and gas cells are left alone). A cell inside two components keeps the first
@@ -89,10 +86,13 @@ def map_cells(cx, cr, cp, lo, shape, flag, pid, stamp, epoch, old_cells, n_old,
     """
     nx, ny, nz = shape[0], shape[1], shape[2]
     n_new = 0
+    n_surf = 0
     n_cov = 0
     for c in range(cx.shape[0]):
         r = cr[c]
         r2 = r * r
+        deep = r - math.sqrt(2.0)
+        deep2 = deep * deep if deep > 0.0 else -1.0
         p = cp[c]
         # local l is inside along axis a when |lo + l + 0.5 - x| < r
         i0 = max(0, int(math.ceil(cx[c, 0] - r - 0.5 - lo[0])))
@@ -107,7 +107,8 @@ def map_cells(cx, cr, cp, lo, shape, flag, pid, stamp, epoch, old_cells, n_old,
                 dy = lo[1] + j + 0.5 - cx[c, 1]
                 for i in range(i0, i1 + 1):
                     dx = lo[0] + i + 0.5 - cx[c, 0]
-                    if dx * dx + dy * dy + dz * dz >= r2:
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 >= r2:
                         continue
                     x = i + nx * (j + ny * k)
                     if stamp[x] == epoch:
@@ -118,6 +119,15 @@ def map_cells(cx, cr, cp, lo, shape, flag, pid, stamp, epoch, old_cells, n_old,
                     stamp[x] = epoch
                     new_cells[n_new] = x
                     n_new += 1
+                    if d2 >= deep2:
+                        surf_cells[n_surf] = x
+                        surf_ijk[n_surf, 0] = i
+                        surf_ijk[n_surf, 1] = j
+                        surf_ijk[n_surf, 2] = k
+                        surf_r[n_surf, 0] = dx + co[c, 0]
+                        surf_r[n_surf, 1] = dy + co[c, 1]
+                        surf_r[n_surf, 2] = dz + co[c, 2]
+                        n_surf += 1
                     if f == FLUID:
                         cov_cells[n_cov] = x
                         cov_p[n_cov] = p
@@ -134,72 +144,85 @@ def map_cells(cx, cr, cp, lo, shape, flag, pid, stamp, epoch, old_cells, n_old,
             pid[x] = -1
             flag[x] = FLUID
             stamp[x] = -epoch
-    return n_new, n_cov, n_unc
+    return n_new, n_surf, n_cov, n_unc
 
 
 @numba.njit(cache=True)
-def build_links(cells, n_cells, pid, flag, shape, link_x, link_q, link_p):
-    """Moving bounce-back links: for each particle cell y = cells[t] and direction q whose cell
-    x = y + c_q is an interior FLUID or INTERFACE cell, the link (x, q, pid[y]): x pulls q from
-    the particle slot (q, y). Order: particle cells in list order, then q. Writes link_x,
-    link_q, link_p up to their capacity; returns the number of links (more than the capacity:
-    grow the arrays and call again)."""
+def build_links(cells, cell_ijk, n_cells, flag, shape, link_x, link_q, link_t):
+    """Moving bounce-back links: for each direction q and particle cell y = cells[t] (the
+    surface cells of map_cells, with their local (i, j, k)) whose cell x = y + c_q is an
+    interior FLUID or INTERFACE cell, the link (x, q, t): x pulls q from the particle slot
+    (q, y). Order: q, then the cells in list order (so that the fill and the force read each
+    population array in about increasing cell order). A link is 13 bytes (x int64, q int8,
+    t int32): the particle, lever arm and wall velocity come from the cell t (link_geometry).
+    Writes the link arrays up to their capacity; returns the number of links (more than the
+    capacity: grow the arrays and call again)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     cap = link_x.shape[0]
     m = 0
-    for t in range(n_cells):
-        y = cells[t]
-        i, j, k = _cell_ijk(y, nx, ny)
-        p = pid[y]
-        for q in range(1, 19):
-            ii = i + _C[q, 0]
-            jj = j + _C[q, 1]
-            kk = k + _C[q, 2]
-            if ii < 1 or ii > nx - 2 or jj < 1 or jj > ny - 2 or kk < 1 or kk > nz - 2:
+    for q in range(1, 19):
+        cqx = _C[q, 0]
+        cqy = _C[q, 1]
+        cqz = _C[q, 2]
+        o = cqx + cqy * nx + cqz * nx * ny
+        for t in range(n_cells):
+            i = cell_ijk[t, 0] + cqx
+            j = cell_ijk[t, 1] + cqy
+            k = cell_ijk[t, 2] + cqz
+            if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
                 continue
-            x = ii + nx * (jj + ny * kk)
+            x = cells[t] + o
             f = flag[x]
             if f != FLUID and f != INTERFACE:
                 continue
             if m < cap:
                 link_x[m] = x
                 link_q[m] = q
-                link_p[m] = p
+                link_t[m] = t
             m += 1
     return m
 
 
+@numba.njit(inline="always")
+def link_geometry(q, t, cells, cell_r, pid, pv, pw):
+    """(p, rx, ry, rz, ux, uy, uz) of a link of direction q from particle cell t: its particle
+    p = pid[cells[t]], the lever arm r = x_b - X = cell_r[t] + c_q / 2 of the link midpoint x_b
+    (half-way between the centres of the particle cell and the fluid cell) and the particle's
+    velocity u_b = v + omega x r there."""
+    p = pid[cells[t]]
+    rx = cell_r[t, 0] + 0.5 * _C[q, 0]
+    ry = cell_r[t, 1] + 0.5 * _C[q, 1]
+    rz = cell_r[t, 2] + 0.5 * _C[q, 2]
+    ux = pv[p, 0] + pw[p, 1] * rz - pw[p, 2] * ry
+    uy = pv[p, 1] + pw[p, 2] * rx - pw[p, 0] * rz
+    uz = pv[p, 2] + pw[p, 0] * ry - pw[p, 1] * rx
+    return p, rx, ry, rz, ux, uy, uz
+
+
 @numba.njit(cache=True)
-def fill_moving_links(F, base, G, shape, lo, period, link_x, link_q, link_p, n_links, px, pv, pw, rho_w,
-                      link_dm):
+def fill_moving_links(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, rho_w):
     """Moving bounce-back (Ladd 1994): the particle slot (q, x - c_q) of copy `base` gets
 
         f_q(x, t + 1) = f*_qb(x, t) + 6 w_q rho_w (c_q . u_b)
 
     (= f*_qb - 2 w_qb rho_w (c_qb . u_b) / c_s^2, qb = opposite of q), with u_b = v + omega x
-    (x_b - X) the particle's velocity at the link midpoint x_b. Reads F (the fluid cells'
-    f*), px, pv, pw (n, 3): centre, velocity, angular velocity. Writes the slots and
-    link_dm[l] = the slot value minus f*_qb(x): the mass the next streaming moves from the
-    particle into the fluid through link l (exact in floating point: Sterbenz). Each slot
-    belongs to one link: the order does not matter."""
+    (x_b - X) the particle's velocity at the link midpoint x_b (link_geometry). Reads F (the
+    fluid cells' f*). Writes the slots. Each slot belongs to one link: the order does not
+    matter. fill_and_force does this and the force in one pass."""
     nx, ny = shape[0], shape[1]
     sy = nx
     sz = nx * ny
     for l in range(n_links):
         x = link_x[l]
-        q = link_q[l]
-        p = link_p[l]
-        bx, by, bz = _midpoint(x, q, nx, ny, lo)
-        rx, ry, rz, ux, uy, uz = _surface_velocity(p, bx, by, bz, px, pv, pw, period)
+        q = np.int64(link_q[l])
+        p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
         cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
-        fin = F[base + _OPP[q] * G + x]
-        val = fin + 6.0 * _W[q] * rho_w * cu
-        F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)] = val
-        link_dm[l] = val - fin
+        F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)] = F[base + _OPP[q] * G + x] + \
+            6.0 * _W[q] * rho_w * cu
 
 
 @numba.njit(cache=True)
-def link_forces(F, base, G, shape, lo, period, link_x, link_q, link_p, n_links, px, pv, pw, galilean,
+def link_forces(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, galilean,
                 force, torque):
     """Momentum exchange on the moving links, per particle: force (n, 3) and torque (n, 3),
     zeroed first, then accumulated in link order (deterministic on one rank).
@@ -211,8 +234,8 @@ def link_forces(F, base, G, shape, lo, period, link_x, link_q, link_p, n_links, 
         dF = f_in (c_qb - u_b) - f_out (c_q - u_b) = (f_in + f_out) c_qb - (f_in - f_out) u_b
 
     or, `galilean` false, the plain momentum exchange (f_in + f_out) c_qb (Ladd 1994). Torque
-    dT = (x_b - X) x dF. The force is the one the fluid exerts on the particle in one time
-    step (lattice units). Reads F copy `base` after fill_moving_links."""
+    dT = (x_b - X) x dF (link_geometry). The force is the one the fluid exerts on the
+    particle in one time step (lattice units). Reads F copy `base` after the fill."""
     nx, ny = shape[0], shape[1]
     sy = nx
     sz = nx * ny
@@ -220,28 +243,77 @@ def link_forces(F, base, G, shape, lo, period, link_x, link_q, link_p, n_links, 
     torque[:] = 0.0
     for l in range(n_links):
         x = link_x[l]
-        q = link_q[l]
-        p = link_p[l]
-        qb = _OPP[q]
-        bx, by, bz = _midpoint(x, q, nx, ny, lo)
-        rx, ry, rz, ux, uy, uz = _surface_velocity(p, bx, by, bz, px, pv, pw, period)
-        fin = F[base + qb * G + x]
+        q = np.int64(link_q[l])
+        p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
+        fin = F[base + _OPP[q] * G + x]
         fout = F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)]
-        s = fin + fout
-        fx = s * _C[qb, 0]
-        fy = s * _C[qb, 1]
-        fz = s * _C[qb, 2]
-        if galilean:
-            d = fin - fout
-            fx -= d * ux
-            fy -= d * uy
-            fz -= d * uz
-        force[p, 0] += fx
-        force[p, 1] += fy
-        force[p, 2] += fz
-        torque[p, 0] += ry * fz - rz * fy
-        torque[p, 1] += rz * fx - rx * fz
-        torque[p, 2] += rx * fy - ry * fx
+        _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque)
+
+
+@numba.njit(inline="always")
+def _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque):
+    qb = _OPP[q]
+    s = fin + fout
+    fx = s * _C[qb, 0]
+    fy = s * _C[qb, 1]
+    fz = s * _C[qb, 2]
+    if galilean:
+        d = fin - fout
+        fx -= d * ux
+        fy -= d * uy
+        fz -= d * uz
+    force[p, 0] += fx
+    force[p, 1] += fy
+    force[p, 2] += fz
+    torque[p, 0] += ry * fz - rz * fy
+    torque[p, 1] += rz * fx - rx * fz
+    torque[p, 2] += rx * fy - ry * fx
+
+
+PREFETCH = 16
+MASS_EXP = 50  # the links' mass is also summed in fixed point, multiples of 2^-50 (as kernels.boundary.INFLOW_EXP)
+
+
+@numba.njit(cache=True)
+def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, rho_w, galilean,
+                   force, torque):
+    """fill_moving_links and link_forces in one pass over the links (the same values and
+    order; one visit of each link's two populations instead of two). Returns (dm, hi, lo):
+    the mass the next streaming moves from the particles into the fluid through the links,
+    the sum over links of (slot value - f*_qb(x)) in link order, and the same as a fixed-point
+    integer hi 2^26 + lo in units of 2^-MASS_EXP (each link's term rounded: integer sums are
+    exact in any order, so a sum over ranks does not depend on the decomposition). The two
+    cache lines of the link PREFETCH ahead are asked for (kernels.prefetch)."""
+    nx, ny = shape[0], shape[1]
+    sy = nx
+    sz = nx * ny
+    force[:] = 0.0
+    torque[:] = 0.0
+    dm = 0.0
+    hi = np.int64(0)
+    lo = np.int64(0)
+    scale = 2.0 ** MASS_EXP
+    for l in range(n_links):
+        if l + PREFETCH < n_links:
+            xa = link_x[l + PREFETCH]
+            qa = np.int64(link_q[l + PREFETCH])
+            prefetch_read(F, base + _OPP[qa] * G + xa)
+            prefetch_write(F, base + qa * G + xa - (_C[qa, 0] + _C[qa, 1] * sy + _C[qa, 2] * sz))
+        x = link_x[l]
+        q = np.int64(link_q[l])
+        p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
+        cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
+        fin = F[base + _OPP[q] * G + x]
+        fout = fin + 6.0 * _W[q] * rho_w * cu
+        F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)] = fout
+        d = fout - fin  # exact (Sterbenz): the mass this link moves
+        dm += d
+        v = np.int64(np.rint(d * scale))
+        h = v >> 26
+        hi += h
+        lo += v - (h << 26)
+        _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque)
+    return dm, hi, lo
 
 
 @numba.njit(cache=True)
