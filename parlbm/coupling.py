@@ -96,6 +96,7 @@ class Coupling:
         self._rho_view = self.rho_flat.reshape((1, nz, ny, nx)).transpose(0, 3, 2, 1)
         self.halo_rho = HaloExchange(sub, self._rho_view)
         self.np = 0
+        self.ids = None
         self.px = np.zeros((0, 3))
         self.pv = np.zeros((0, 3))
         self.pw = np.zeros((0, 3))
@@ -138,6 +139,10 @@ class Coupling:
         shifted by the periodic lengths (the kernel takes shifted centres), in component order:
         centres, radii, parents and offsets from the parent's centre."""
         offset = centres - self.px[parent]
+        # wrap each particle's centre into the domain on periodic axes (its components with it)
+        L = self.period
+        shift = np.where(L > 0, -L * np.floor(self.px / np.where(L > 0, L, 1.0)), 0.0)
+        centres = centres + shift[parent]
         lo = self.lo
         hi = self.lo + self.dims
         shifts = []
@@ -162,6 +167,14 @@ class Coupling:
                 np.concatenate(out_p)[order].astype(np.int64), np.ascontiguousarray(np.concatenate(out_o)[order]))
 
     @staticmethod
+    def _renumber(old_ids, new_ids):
+        """Row in new_ids of each row of old_ids (-1: gone)."""
+        order = np.argsort(new_ids, kind="stable")
+        pos = np.clip(np.searchsorted(new_ids[order], old_ids), 0, max(len(new_ids) - 1, 0))
+        found = (len(new_ids) > 0) & (new_ids[order][pos] == old_ids) if len(new_ids) else np.zeros(len(old_ids), bool)
+        return np.where(found, order[pos], -1).astype(np.int64)
+
+    @staticmethod
     def _grow(arr, n):
         if arr.shape[0] >= n:
             return arr
@@ -171,10 +184,12 @@ class Coupling:
     def map(self, positions, orientations, velocities, omegas, shape_ids, radii, particle_ids=None) -> bool:
         """Put the particles (rows 0..n-1: this rank's owned particles and ghost copies, all
         that can reach the ghosted block) on the lattice: positions (n, 3) of the centres in
-        lattice units of the global grid, orientations (n, 4) quaternions (w, x, y, z), velocities
-        and angular velocities (n, 3) in lattice units, shape_ids (n,) into the ShapeTable,
-        radii (n,) volume-equivalent radii in cells. `particle_ids` is kept for the caller
-        (`self.ids`). Periodic images are made here.
+        lattice units of the global grid (on periodic axes any image: they are wrapped here),
+        orientations (n, 4) quaternions (w, x, y, z), velocities and angular velocities (n, 3)
+        in lattice units, shape_ids (n,) into the ShapeTable, radii (n,) volume-equivalent
+        radii in cells. Periodic images are made here. `particle_ids` (n,) unique ids: when the
+        rows are not in the order of the previous map (DEM migration), the cells a particle
+        uncovered find its new row by id (without ids the rows must keep their order).
 
         Updates fluid.flag (PARTICLE / FLUID), `pid`, the covered cells' transfer, the refill of
         the uncovered cells (copy `parity`), the moving links. Must run after the swap and
@@ -187,7 +202,8 @@ class Coupling:
         self.px = np.ascontiguousarray(positions, dtype=np.float64).reshape(n, 3)
         self.pv = np.ascontiguousarray(velocities, dtype=np.float64).reshape(n, 3)
         self.pw = np.ascontiguousarray(omegas, dtype=np.float64).reshape(n, 3)
-        self.ids = None if particle_ids is None else np.asarray(particle_ids)
+        prev_ids = self.ids
+        self.ids = None if particle_ids is None else np.asarray(particle_ids, dtype=np.int64)
         centres, rad, parent = self.components(positions, orientations, shape_ids, radii)
         self.comp = (centres, rad, parent)
         cx, cr, cp, co = self._images(centres, rad, parent)
@@ -206,6 +222,8 @@ class Coupling:
             self.n_cells, self._new, self.surf, self.surf_ijk, self.surf_r, self._cov, self._cov_p, self._unc, self._unc_p)
         self.cells, self._new = self._new, self.cells
         self.n_cells, self.n_cov, self.n_unc = n_new, n_cov, n_unc
+        if n_unc and prev_ids is not None and self.ids is not None and not np.array_equal(prev_ids, self.ids):
+            self._unc_p[:n_unc] = self._renumber(prev_ids, self.ids)[self._unc_p[:n_unc]]
         base = fl.parity * Q * self.G
         # covered cells: mass to the book, momentum to the particles
         self.imp_force[:] = 0.0

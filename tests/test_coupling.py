@@ -329,3 +329,29 @@ def test_lubrication_coupling_clump_parents():
     cp.map(x, np.repeat(ROT0, 2, axis=0), v, np.zeros((2, 3)), np.array([0, 0]), np.array([4.0, 4.0]))
     f, t = cp.lubrication(1 / 6)
     assert f[0, 0] < 0 and np.allclose(f[1], -f[0]) and np.abs(t).max() < 1e-15
+
+
+def test_rows_renumbered_by_id_and_unwrapped_positions():
+    """Two spheres whose rows swap between maps (as after a DEM migration) and whose positions
+    are given as far periodic images: the same cells, and uncovered cells refilled with the
+    velocity of the particle that left them, found by id."""
+    fl = periodic_fluid(24)
+    cp = Coupling(fl, ShapeTable())
+    x = np.array([[6.0, 6.0, 6.0], [17.0, 17.0, 17.0]])
+    v = np.array([[0.05, 0.0, 0.0], [0.0, -0.04, 0.0]])
+    rot, sh, r = np.repeat(ROT0, 2, axis=0), np.array([0, 0]), np.array([3.5, 3.5])
+    cp.map(x, rot, v, np.zeros((2, 3)), sh, r, np.array([10, 20]))
+    fl.rebuild()
+    fl.initialise()
+    x2 = (x + 10 * v)[::-1] + np.array([[24.0, -48.0, 0.0], [-24.0, 0.0, 72.0]])
+    cp.map(x2, rot, v[::-1], np.zeros((2, 3)), sh, r, np.array([20, 10]))
+    assert np.array_equal(fl.flag == PARTICLE, brute_mask(fl, (x + 10 * v) % 24, r))
+    assert cp.n_unc > 0
+    f = fl.copy(fl.parity)
+    for x_unc, p in zip(cp._unc[:cp.n_unc], cp._unc_p[:cp.n_unc]):
+        i, j, k = np.unravel_index(x_unc, fl.shape, order="F")
+        if min(i, j, k) < 1 or max(i, j, k) > 24:
+            continue
+        cells = f[:, i, j, k]
+        u = (cells[:, None] * np.array(__import__("parlbm.lattice").lattice.C)).sum(0) / cells.sum()
+        assert np.allclose(u, v[::-1][p], atol=1e-12)

@@ -408,6 +408,7 @@ def refill(F, base, G, shape, lo, period, cells, cell_p, n, flag, stamp, epoch, 
         this can choose differently on another decomposition.
 
     mass[t] = sum_q f_q (the fluid mass the cell brings, for the mass book; 0 for a ghost).
+    cell_p[t] < 0 (the particle that left the cell is no longer listed): u_b = 0, no impulse.
     The momentum sum_q f_q c_q is taken from impulse[cell_p[t]] (and its moment from
     impulse_torque). Reads flag, stamp (uncovered cells: -epoch), rho_field (exchanged)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
@@ -420,8 +421,10 @@ def refill(F, base, G, shape, lo, period, cells, cell_p, n, flag, stamp, epoch, 
             mass[t] = 0.0
             continue
         p = cell_p[t]
-        rx, ry, rz, ux, uy, uz = _surface_velocity(p, lo[0] + i + 0.5, lo[1] + j + 0.5, lo[2] + k + 0.5,
-                                                   px, pv, pw, period)
+        rx = ry = rz = ux = uy = uz = 0.0
+        if p >= 0:
+            rx, ry, rz, ux, uy, uz = _surface_velocity(p, lo[0] + i + 0.5, lo[1] + j + 0.5, lo[2] + k + 0.5,
+                                                       px, pv, pw, period)
         rsum = 0.0
         cnt = 0
         best = -1
@@ -478,6 +481,8 @@ def refill(F, base, G, shape, lo, period, cells, cell_p, n, flag, stamp, epoch, 
             my += f * _C[a, 1]
             mz += f * _C[a, 2]
         mass[t] = m
+        if p < 0:
+            continue
         impulse[p, 0] -= mx
         impulse[p, 1] -= my
         impulse[p, 2] -= mz
