@@ -8,6 +8,7 @@ The dam-break study checks the CSV, the plot, the recommendation, a refused valu
 and that a second invocation runs nothing.
 """
 import csv
+import json
 
 import pytest
 
@@ -135,3 +136,22 @@ def test_metric_and_value_parsing(tmp_path):
         Metric.parse("x:at=3").measure(tmp_path)
     m = Metric.parse("field:velocity.x:mean")
     assert (m.field, m.component, m.reducer) == ("velocity", 0, "mean")
+
+
+def test_two_ranks_give_the_one_rank_metric_and_a_timeout_is_a_row(tmp_path):
+    """--ranks 2 runs under mpiexec (results do not depend on the rank count: the same bits);
+    a run over --timeout is killed and becomes a row that a resumed study runs again."""
+    coarse = ["--vary", "domain.dx=0.0027", "--set", "time.dt=7.29e-3", "--metric", "max_velocity"]
+    env = dict(ENV, MPIEXEC_TIMEOUT="120")
+    run_cli(["study", POISEUILLE, *coarse, "--out", str(tmp_path / "one")], timeout=120, env=env)
+    run_cli(["study", POISEUILLE, *coarse, "--ranks", "2", "--out", str(tmp_path / "two")], timeout=180, env=env)
+    one, two = _rows(tmp_path / "one")[0], _rows(tmp_path / "two")[0]
+    assert two["status"] == "ok" and two["metric"] == one["metric"]
+    assert json.loads(next((tmp_path / "two").glob("runs/*/run.json")).read_text())["ranks"] == 2
+    slow = ["--vary", "domain.dx=0.0003", "--set", "time.dt=9e-5", "--timeout", "0.5"]
+    p = run_cli(["study", POISEUILLE, *slow, "--out", str(tmp_path / "slow")], timeout=60, env=env)
+    row = _rows(tmp_path / "slow")[0]
+    assert row["status"] == "timeout" and "timed out after 0.5 s" in row["reason"], p.stdout
+    assert "no run gave the metric" in p.stdout
+    p = run_cli(["study", POISEUILLE, *slow, "--out", str(tmp_path / "slow")], timeout=60, env=env)
+    assert "1 run(s) made, 0 reused" in p.stdout  # a time-out is tried again
