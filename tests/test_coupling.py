@@ -10,7 +10,10 @@ node (drag) or off it (settling):
 - drag on a fixed sphere, c = 0.0654: K -3.0% (d = 8, L = 16), -4.6% (d = 12, L = 24),
   -3.8% (d = 16, L = 32) below the series; independent of tau with Lambda = 3/16. With
   Lambda = 1/12: -2.2% (d = 12); BGK tau = 0.7: -0.6% (d = 12).
-- settling at Re 0.05: d = 8, L = 32: U -0.3% from U_St / K(c); d = 12, L = 48: -0.7%.
+- settling at Re 0.05-0.07: U from U_St / K(c) -0.3% (d = 8, L = 32), -0.8% (d = 8, L = 48),
+  -0.7% (d = 12, L = 48), -1.2% (d = 12, L = 72); the test runs the first.
+- rank invariance (a 1- and 2-rank script, not a test here): a sphere moving across the
+  block cut gives bit-identical fluid fields and link mass book on 1 and 2 ranks.
 """
 import math
 from types import SimpleNamespace
