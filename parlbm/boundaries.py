@@ -198,6 +198,11 @@ class Links:
     def __len__(self):
         return int(self.x.size)
 
+    def set_cells(self, cells):
+        """The cells (indices into the per-cell groups of the non-no-slip links) that fill()
+        visits from now on: a free surface lists the wetted ones each step. Local."""
+        self.cells = cells
+
     def fill(self, F, base, G, flag):
         """Write the solid slots of copy `base` (see kernels.boundary.fill_links); with a free
         surface attached (`attach_free_surface`), also the wall mass of the interface cells. Local."""

@@ -16,7 +16,7 @@ State registry
 --------------
 ``Run.state()`` returns ``{name: (kind, data)}``; ``Run.load_state(state)`` takes the same
 dict back (read from a checkpoint, possibly written on another rank count and process grid)
-and puts it in place; :func:`read_checkpoint` then calls ``run.fluid.prepare()``.  ``name``
+and puts it in place; :func:`read_checkpoint` then calls ``run.restored()``.  ``name``
 is an HDF5 path such as ``"fluid/f"`` (``/`` makes groups).  Kinds:
 
 ``"field"``
@@ -85,8 +85,8 @@ COVERAGE = {
     "fluid.forces": "derived: recomputed by Fluid.obstacle_forces()",
     "fluid.links.obstacle_m": "scratch of Links.obstacle_forces_global (the obstacles' link momenta)",
     # rheology (non-Newtonian fluid)
-    "fluid.tau_field": "state fluid/tau (relaxation times: the Newton start of the next step)",
-    "fluid.clipped": "derived: counted anew in each step",
+    "fluid.relax.tau_field": "state fluid/tau (relaxation times: the Newton start of the next step)",
+    "fluid.relax.clipped": "derived: counted anew in each step",
     # free surface (Run.fs), when the scene has gas
     "fluid.flag": "state fluid/flag (changes only with a free surface; ghosts re-exchanged)",
     "fs.mass": "state freesurface/mass",
@@ -105,6 +105,8 @@ COVERAGE = {
     "fs.ghosts": "derived from the flags: FreeSurface.rebuild()",
     "fs.ghosts_buf": "derived from the flags: FreeSurface.rebuild()",
     "fs.conv_buf": "scratch of one step",
+    "fs.nconv": "scratch of one step (mark -> the band)",
+    "fs.band": "scratch of one step (a view of fs.band_buf)",
     "fs.run_start": "derived from the flags: FreeSurface.rebuild()",
     "fs.run_len": "derived from the flags: FreeSurface.rebuild()",
     "fs.band_buf": "scratch of one step",
@@ -123,8 +125,8 @@ COVERAGE = {
     "sim.step": "clock: root attribute step",
     "sim.wall_start": "timing only",
     "sim.callback_seconds": "timing only (where the time went)",
-    "fluid.laps.seconds": "timing only (where the time went)",
-    "fluid.laps._t": "timing only (where the time went)",
+    "timestep.laps.seconds": "timing only (where the time went)",
+    "timestep.laps._t": "timing only (where the time went)",
     "fs.h_tau.arr": "the halo exchange's view of fluid.tau_field",
     "sim.stop_step": "a parameter of the restarted run: time.end (which may change) or --steps",
     "compute_seconds": "timing only (mlups, imbalance)",
@@ -665,7 +667,7 @@ def check_scene(path, scene):
 
 def read_checkpoint(path, run) -> int:
     """Load the checkpoint folder ``path`` into a freshly built ``run`` (any rank count and
-    process grid), then ``run.fluid.prepare()``; returns the step.  COLLECTIVE."""
+    process grid), then ``run.restored()``; returns the step.  COLLECTIVE."""
     import h5py
 
     comm = run.comm
@@ -750,8 +752,7 @@ def read_checkpoint(path, run) -> int:
     except Exception as exc:  # noqa: BLE001
         err = _describe(exc)
     _agree(comm, err, what)
-    if run.fluid is not None:
-        run.fluid.prepare()
+    run.restored()
     run.sim.step = step
     sched = json.loads(attrs["schedules"])
     for name, s in getattr(run, "schedules", {}).items():

@@ -15,7 +15,6 @@ from parlbm import boundaries
 from parlbm.kernels import boundary as kb
 from parlbm.kernels.codegen import stream_collide_kernels, wants_prefetch
 from parlbm.lattice import C, Q
-from parlbm.timing import Laps
 
 TRT_MAGIC = 3.0 / 16.0
 
@@ -29,6 +28,27 @@ def relaxation_rates(tau: float, collision: str, magic: float = TRT_MAGIC) -> tu
     return omp, 1.0 / tau_m
 
 
+class ConstantTau:
+    """One relaxation time for the whole fluid (no rheology / LES phase): the plain generated
+    stream-collide kernels (kernels.codegen) and no per-cell array."""
+
+    def __init__(self, shape, tau, omp, omm, prefetch):
+        self.tau, self.omp, self.omm = tau, omp, omm
+        self.kernels = stream_collide_kernels(shape, prefetch)
+        self.tau_field = np.full(1, tau)  # a placeholder the free-surface kernels accept
+        self.params = np.zeros(1)
+        self.clipped = np.zeros(1, dtype=np.int64)
+
+    def collide(self, parity, F, run_start, run_len, run_chunk, g):
+        self.kernels[parity](F, run_start, run_len, run_chunk, self.omp, self.omm, *g)
+
+    def clipped_cells(self) -> int:
+        return 0
+
+    def tau_interior(self, shape):
+        return np.full(tuple(int(s) for s in shape), self.tau)
+
+
 class Fluid:
     """Populations of one subdomain. `sub`: decomposition.cartesian.Subdomain."""
 
@@ -38,6 +58,8 @@ class Fluid:
 
     def __init__(self, sub, flag, bid, table, tau, collision="trt", gravity=(0.0, 0.0, 0.0),
                  dtype=np.float64, magic=TRT_MAGIC, rheology=None):
+        """`rheology`: a parlbm.rheology.Rheology (the local relaxation time of the rheology /
+        LES phase, parlbm.rheology.LocalTau) or None (one tau, ConstantTau)."""
         self.sub = sub
         self.shape = tuple(sub.ghosted_shape)
         self.G = int(np.prod(self.shape))
@@ -57,27 +79,34 @@ class Fluid:
         self.rheology = rheology  # parlbm.rheology.Rheology or None (constant tau)
         prefetch = wants_prefetch(self.F.nbytes * sub.grid.size)
         if rheology is None:
-            self.kernels = stream_collide_kernels(self.shape, prefetch)
-            self.tau_field = np.full(1, tau)
-            self.rparams = np.zeros(1)
+            self.relax = ConstantTau(self.shape, tau, self.omp, self.omm, prefetch)
         else:
-            from parlbm.kernels.codegen_rheology import rheology_kernels
+            from parlbm.rheology import LocalTau
 
-            self.kernels = rheology_kernels(self.shape, rheology, prefetch)
-            self.tau_field = rheology.allocate_tau(self.G)  # stateful: Newton start of the next step
-            self.rparams = rheology.params()
+            self.relax = LocalTau(self.shape, rheology, prefetch)
+        self.kernels = self.relax.kernels
         self.halos = [HaloExchange(sub, self.copy(p), stencil=C) for p in (0, 1)]
         self.rebuild()
         self.forces = np.zeros((len(table.kind), 3))
-        self.laps = Laps()  # seconds per piece of the step (parlbm.timing)
+
+    # the rheology phase's arrays, by the names the tests and the free surface use
+    tau_field = property(lambda self: self.relax.tau_field)
+    clipped = property(lambda self: self.relax.clipped)
+    rparams = property(lambda self: self.relax.params)
 
     def rebuild(self):
         """Recompute fluid runs and boundary links from the flag field. Local."""
         self.run_start, self.run_len = boundaries.fluid_runs(self.flag)
         self.run_chunk = boundaries.run_chunks(self.run_len)
-        self.clipped = np.zeros(max(self.run_chunk.shape[0] - 1, 1), dtype=np.int64)
         self.links = boundaries.Links(self.flag, self.bid, self.table)
         self.fluid_cells = int(self.run_len.sum())
+
+    def set_runs(self, run_start, run_len, fluid_cells):
+        """Take the runs of cells the stream-collide kernels update (flat start index and
+        length) from a phase that changes the flags every step (the free surface). Local."""
+        self.run_start, self.run_len = run_start, run_len
+        self.run_chunk = boundaries.run_chunks(run_len)
+        self.fluid_cells = int(fluid_cells)
 
     def copy(self, p):
         """View of population copy p as [q, i, j, k] (ghosted; cells stored x fastest)."""
@@ -106,15 +135,11 @@ class Fluid:
         Books the mass streamed in through open faces into `boundary_inflow` (this rank,
         fixed point)."""
         self.boundary_inflow += self.pending_inflow
-        k = self.kernels[self.parity]
-        if self.rheology is None:
-            k(self.F, self.run_start, self.run_len, self.run_chunk, self.omp, self.omm, *self.g)
-        else:
-            if self.clipped.shape[0] < self.run_chunk.shape[0] - 1:
-                self.clipped = np.zeros(self.run_chunk.shape[0] - 1, dtype=np.int64)
-            self.clipped[:] = 0
-            k(self.F, self.run_start, self.run_len, self.run_chunk, self.tau_field, self.clipped,
-              self.rparams, *self.g)
+        self.relax.collide(self.parity, self.F, self.run_start, self.run_len, self.run_chunk, self.g)
+
+    def swap(self):
+        """The copy just written becomes the current one. Local."""
+        self.parity ^= 1
 
     def boundary_inflow_global(self, comm) -> float:
         """Lattice mass that came in through open faces on all ranks since the start: an exact
@@ -122,24 +147,19 @@ class Fluid:
         return math.ldexp(float(comm.allreduce(self.boundary_inflow)), -kb.INFLOW_EXP)
 
     def step(self):
-        """One stream-collide step for this block. Collective (halo exchange)."""
-        laps = self.laps
-        laps.begin()
+        """One stream-collide step for this block, outside a run (tests, benchmarks); a run
+        composes the same pieces (parlbm.phases.FluidPhase). Collective (halo exchange)."""
         self.collide_runs()
-        laps.lap(self.LAP_COLLIDE)
-        self.parity ^= 1
+        self.swap()
         self.prepare()
-        laps.lap(self.LAP_PREPARE)
 
     def clipped_cells(self) -> int:
         """Cells whose relaxation time was clipped in the last step (this rank). Local."""
-        return int(self.clipped.sum()) if self.rheology is not None else 0
+        return self.relax.clipped_cells()
 
     def tau_interior(self):
         """Relaxation time of the interior cells (constant tau without rheology). Local."""
-        if self.rheology is None:
-            return np.full(tuple(int(s) for s in self.sub.shape), self.tau)
-        return self.tau_field.reshape(self.shape, order="F")[1:-1, 1:-1, 1:-1].copy()
+        return self.relax.tau_interior(self.sub.shape)
 
     def obstacle_forces(self):
         """Momentum-exchange force on each boundary id (lattice units), this rank's part. Local."""

@@ -76,6 +76,8 @@ class FreeSurface:
         self.tau_flat = fl.tau_field if fl.rheology is not None else np.zeros(1)
         self.wall_dm = np.zeros(fl.G)  # mass through each interface cell's wall links (Links.fill)
         self.rho_in = np.zeros(fl.G)  # density each interface cell streams in (interface_exchange, for mark)
+        self.nconv = 0  # interface cells marked to convert in this step (mark -> the band)
+        self.band = self.band_buf[:0]  # cells around the conversions of this step
         fl.links.attach_free_surface(self.wall_dm, self.flat["phi"], RHO_GAS, fl.g)
 
     # -- set-up ------------------------------------------------------------------------------
@@ -121,75 +123,73 @@ class FreeSurface:
         nr, ni, nl, nj, ng, nf, nw = kf.runs_and_interface(
             self.shape_arr, self.flat["flag"], self.flag64, merge, self.run_start, self.run_len, self.icells_buf,
             self.lone_buf, self.joined_buf, self.ghosts_buf, links.cell_x, links.plane_start, links.wet_buf)
-        links.cells = links.wet_buf[:nw]
-        fl.run_start = self.run_start[:nr]
-        fl.run_len = self.run_len[:nr]
-        fl.run_chunk = boundaries.run_chunks(fl.run_len)
-        fl.fluid_cells = nf
+        links.set_cells(links.wet_buf[:nw])
+        fl.set_runs(self.run_start[:nr], self.run_len[:nr], nf)
         self.icells = self.icells_buf[:ni]
         self.lone = self.lone_buf[:nl]
         self.joined = self.joined_buf[:nj]
         self.ghosts = self.ghosts_buf[:ng]
 
-    # -- time step -----------------------------------------------------------------------------
-    def step(self):
-        """One free-surface LBM step. Collective."""
+    # -- time step: the pieces parlbm.phases.FreeSurfacePhase puts around the fluid's -----------
+    def exchange_interface(self):
+        """Before the fluid's stream-collide (which pulls the gas slots it writes): mass exchange
+        and gas reconstruction of the interface cells in the fluid runs. Local."""
         fl, f = self.fl, self.flat
-        G, sx, sy, sz = fl.G, *self.strides
-        p = fl.parity
-        src, dst = p * Q * G, (1 - p) * Q * G
+        kf.interface_exchange(fl.F, fl.parity * Q * fl.G, fl.G, *self.strides, self.joined, f["flag"], f["mass"],
+                              f["phi"], self.wall_dm, RHO_GAS, *fl.g, self.rho_in)
+
+    def collide_interface(self):
+        """After the fluid's stream-collide (with a rheology the interface cells take the fluid's
+        tau of this step): exchange, stream and collide the other interface cells. Local."""
+        fl, f = self.fl, self.flat
+        G, p = fl.G, fl.parity
         rh = fl.rheology
-        model = -1 if rh is None else rh.model_id
         if self.iclipped.shape[0] < len(self.lone):
             self.iclipped = np.zeros(2 * len(self.lone), dtype=np.int64)
         clipped = self.iclipped[: len(self.lone)]
         clipped[:] = 0
-        laps = fl.laps
-        laps.begin()
-        common = (fl.F, src, G, sx, sy, sz)
-        fields = (f["flag"], f["mass"], f["phi"], self.wall_dm, RHO_GAS, *fl.g, self.rho_in)
-        kf.interface_exchange(*common, self.joined, *fields)  # before the runs: they pull its gas slots
-        laps.lap("free surface: interface exchange")
-        fl.collide_runs()
-        laps.lap(fl.LAP_COLLIDE)
-        if self.h_tau is not None:  # the ghosts' tau of this step, for the interface cells' mean
-            self.h_tau.exchange()
-            laps.lap("rheology: tau halo exchange")
-        # after the runs: with a rheology the interface cells take the fluid's tau of this step
-        kf.interface_exchange_collide(*common, self.lone, *fields, dst, fl.omp, fl.omm, self.tau_flat, fl.rparams,
-                                      model, rh is not None and rh.collision == "trt", clipped)
-        laps.lap("free surface: interface stream-collide")
-        fl.parity = p = 1 - p
-        base = p * Q * G
-        if self.needs_mom:  # overlapped with mark
-            kf.shell_moments(fl.F, base, G, self.shape_arr, self.mom_sides, self.mom)
-            self.h_mom.start()
-        nc = kf.mark(self.rho_in, self.shape_arr, self.icells, f["flag"], f["mass"], f["phi"], EPS, LONELY,
-                     self.mark_new, self.conv_buf)
-        self.h_flag.start()
+        kf.interface_exchange_collide(fl.F, p * Q * G, G, *self.strides, self.lone, f["flag"], f["mass"], f["phi"],
+                                      self.wall_dm, RHO_GAS, *fl.g, self.rho_in, (1 - p) * Q * G, fl.omp, fl.omm,
+                                      self.tau_flat, fl.rparams, -1 if rh is None else rh.model_id,
+                                      rh is not None and rh.collision == "trt", clipped)
+
+    def mark(self):
+        """After the parity swap: the moments of the outer interior layer (for new interface
+        cells beside a ghost layer) and the interface cells that fill or empty. Local; then
+        the flags (and those moments) travel (mark_exchanges)."""
+        fl, f = self.fl, self.flat
         if self.needs_mom:
-            self.h_mom.finish()
-        self.h_flag.finish()
-        nb = kf.build_band(self.shape_arr, self.conv_buf[:nc], self.ghosts, f["flag"], self.band_mark, self.band_buf)
-        band = self.band_buf[:nb]
-        for close in (kf.close_after_filling, kf.close_after_emptying):
-            close(self.shape_arr, band, f["flag"], f["tmp"])
-            self.h_flag.exchange()
-        kf.init_new_interface(fl.F, base, G, self.shape_arr, band, f["flag"], self.mom)
-        kf.excess_shares(fl.F, base, G, self.shape_arr, band, f["flag"], f["mass"], f["share"])
-        self.h_share.exchange()
-        kf.gather_and_finalise(fl.F, base, G, self.shape_arr, band, f["flag"], f["mass"], f["share"], f["tmp"],
-                               f["phi"])
-        laps.lap("free surface: conversions")
-        for h in (self.h_flag, self.h_mass, self.h_phi):  # three messages in flight at once
-            h.start()
-        for h in (self.h_flag, self.h_mass, self.h_phi):
-            h.finish()
-        laps.lap("free surface: flag, mass, fill halo exchange")
-        self.rebuild()
-        laps.lap("free surface: runs and interface lists")
-        fl.prepare()
-        laps.lap(fl.LAP_PREPARE)
+            kf.shell_moments(fl.F, fl.parity * Q * fl.G, fl.G, self.shape_arr, self.mom_sides, self.mom)
+        self.nconv = kf.mark(self.rho_in, self.shape_arr, self.icells, f["flag"], f["mass"], f["phi"], EPS, LONELY,
+                             self.mark_new, self.conv_buf)
+
+    def close_after_filling(self):
+        """The band of cells around the conversions; gas neighbours of filled cells become
+        interface. Local; then the flags travel."""
+        f = self.flat
+        nb = kf.build_band(self.shape_arr, self.conv_buf[:self.nconv], self.ghosts, f["flag"], self.band_mark,
+                           self.band_buf)
+        self.band = self.band_buf[:nb]
+        kf.close_after_filling(self.shape_arr, self.band, f["flag"], f["tmp"])
+
+    def close_after_emptying(self):
+        """Fluid neighbours of emptied cells become interface. Local; then the flags travel."""
+        kf.close_after_emptying(self.shape_arr, self.band, self.flat["flag"], self.flat["tmp"])
+
+    def excess_shares(self):
+        """Populations of new interface cells, and the excess mass shares of converted cells.
+        Local; then the shares travel."""
+        fl, f = self.fl, self.flat
+        base = fl.parity * Q * fl.G
+        kf.init_new_interface(fl.F, base, fl.G, self.shape_arr, self.band, f["flag"], self.mom)
+        kf.excess_shares(fl.F, base, fl.G, self.shape_arr, self.band, f["flag"], f["mass"], f["share"])
+
+    def gather_shares(self):
+        """Receivers gather the shares; the conversions are final. Local; then flags, mass and
+        fill travel."""
+        fl, f = self.fl, self.flat
+        kf.gather_and_finalise(fl.F, fl.parity * Q * fl.G, fl.G, self.shape_arr, self.band, f["flag"], f["mass"],
+                               f["share"], f["tmp"], f["phi"])
 
     # -- diagnostics -----------------------------------------------------------------------------
     def clipped_cells(self) -> int:

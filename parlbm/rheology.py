@@ -428,3 +428,34 @@ def _local_tau_array(Pn, rho, tau_prev, model_id, params):
     for i in range(Pn.shape[0]):
         out[i] = local_tau(Pn[i], rho[i], tau_prev[i], model_id, params)
     return out
+
+
+class LocalTau:
+    """The rheology / LES phase's state on one rank's block: the per-cell relaxation time (the
+    next step's Newton start and the viscosity field), the clipped-cell counts and the
+    generated kernels that solve the model inside the stream-collide
+    (kernels.codegen_rheology). The fluid calls it where a constant tau would be used
+    (parlbm.fluid.ConstantTau has the same methods)."""
+
+    def __init__(self, shape, rheology: Rheology, prefetch: bool):
+        from parlbm.kernels.codegen_rheology import rheology_kernels
+
+        self.rheology = rheology
+        self.kernels = rheology_kernels(shape, rheology, prefetch)
+        self.shape = tuple(int(s) for s in shape)
+        self.tau_field = rheology.allocate_tau(int(np.prod(self.shape)))  # stateful: Newton start
+        self.params = rheology.params()
+        self.clipped = np.zeros(1, dtype=np.int64)  # cells clipped per chunk of runs, last step
+
+    def collide(self, parity, F, run_start, run_len, run_chunk, g):
+        chunks = run_chunk.shape[0] - 1
+        if self.clipped.shape[0] < chunks:
+            self.clipped = np.zeros(chunks, dtype=np.int64)
+        self.clipped[:] = 0
+        self.kernels[parity](F, run_start, run_len, run_chunk, self.tau_field, self.clipped, self.params, *g)
+
+    def clipped_cells(self) -> int:
+        return int(self.clipped.sum())
+
+    def tau_interior(self, shape):
+        return self.tau_field.reshape(self.shape, order="F")[1:-1, 1:-1, 1:-1].copy()

@@ -25,6 +25,10 @@ class Laps:
         self.seconds[name] = self.seconds.get(name, 0.0) + (now - self._t)
         self._t = now
 
+    def skip(self):
+        """Start the next lap here without booking the time since the previous one."""
+        self._t = _time.perf_counter()
+
 
 def phase_table(comm, seconds: dict[str, float]):
     """Rows (name, max over ranks, mean over ranks, share of the summed mean) of this run's

@@ -4,9 +4,7 @@ Lattice units unless stated. Channels: fluidcases.channel (walls at z, periodic 
 body force along x, dx = dt = 1 ms so lattice values are round), H = 24 cells across
 (half-width h = 12), one thread (the runs are tiny; threads only add barriers).
 
-Until parlbm.runner.Run builds rheology itself, `rheo_run` makes a Newtonian Run with the
-scene's reference tau and swaps its Fluid.step for the rheology kernel: exactly the
-integration the runner is to do (allocate tau, clipped; call the kernel with params).
+`rheo_run` builds a Run whose rheology phase comes from the scene (the path users get).
 """
 import copy
 import math
@@ -24,6 +22,7 @@ from parlbm.lattice import C, Q
 from parlbm.rheology import (A_OF_PNORM, BINGHAM, HERSCHEL_BULKLEY, NPARAMS, P_CS2, P_K,
                              P_N, P_TAU0, P_TAU_Y, POWER_LAW, Rheology, local_tau, pneq_norm)
 from parlbm.fluid import Fluid
+from parlbm.phases import TimeStep
 from parlbm.runner import Run
 from parlbm.scene import scene_from_dict
 from parlbm.units import LatticeParams
@@ -217,8 +216,10 @@ def test_newtonian_through_rheology_path_is_bit_identical(collision):
     les = Run(scene_from_dict(d), COMM, None, progress=False)
     fl = les.fluid  # the same fluid, built with a cs = 0 Smagorinsky rheology (the scene refuses cs = 0)
     rheo0 = Rheology(model="newtonian", tau0=les.units.tau, cs=0.0, collision=collision)
-    les.fluid = Fluid(fl.sub, fl.flag, fl.bid, fl.table, fl.tau, collision, fl.g, fl.dtype, rheology=rheo0)
-    les.fluid.initialise(rho=les._hydrostatic_rho())
+    les.fluid = les.fluid_phase.fluid = Fluid(fl.sub, fl.flag, fl.bid, fl.table, fl.tau, collision, fl.g, fl.dtype,
+                                              rheology=rheo0)
+    les.timestep = TimeStep(les.phases)  # the time step of the swapped fluid
+    les.fluid.initialise(rho=les.fluid_phase._hydrostatic_rho())
     les.run(200)
     assert np.array_equal(les.fluid.F, ref.fluid.F), np.abs(les.fluid.F - ref.fluid.F).max()
     db = nonnewtonian_channel(2e-5, {"rheology": "bingham", "plastic_viscosity": d["fluid"]["viscosity"],
