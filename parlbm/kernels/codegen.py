@@ -63,21 +63,28 @@ def _axis_sum(ax: int) -> str:
     return f"(({pos}) - ({neg}))"
 
 
+def moments_lines(indent: str = "            ", g=("gx", "gy", "gz")) -> list[str]:
+    """Kernel body lines: from the locals f0..f18, rho, the force rho g (Fx, Fy, Fz; `g`: the
+    names of the acceleration), irho and the Guo velocity ux, uy, uz. The one definition of
+    the moments every collision uses (bulk, rheology and interface kernels)."""
+    out = [indent + "rho = " + " + ".join(f"f{q}" for q in range(19))]
+    out += [f"{indent}F{v} = rho * {gv}" for v, gv in zip("xyz", g)]
+    out.append(indent + "irho = 1.0 / rho")
+    out += [f"{indent}u{v} = ({_axis_sum(ax)} + 0.5 * F{v}) * irho" for ax, v in enumerate("xyz")]
+    return out
+
+
 def pull_and_moments_lines(shape, src: int) -> list[str]:
     """Kernel body lines (12-space indent, cell index `n`): pull the 19 populations f0..f18
-    of copy `src` with constant offsets, then rho, the force rho g (Fx, Fy, Fz), irho and the
-    Guo velocity ux, uy, uz. Shared by the constant-tau and the rheology generators."""
+    of copy `src` with constant offsets, then moments_lines. Shared by the constant-tau and
+    the rheology generators."""
     G = int(np.prod(shape))
     sx, sy, sz = cell_strides(shape)
     out = []
     for q in range(19):
         o = int(C[q][0] * sx + C[q][1] * sy + C[q][2] * sz)
         out.append(f"            f{q} = F[n + np.uint64({(src * 19 + q) * G - o})]")
-    out.append("            rho = " + " + ".join(f"f{q}" for q in range(19)))
-    out += [f"            F{v} = rho * g{v}" for v in "xyz"]
-    out.append("            irho = 1.0 / rho")
-    out += [f"            u{v} = ({_axis_sum(ax)} + 0.5 * F{v}) * irho" for ax, v in enumerate("xyz")]
-    return out
+    return out + moments_lines()
 
 
 def next_run_prefetch_lines(shape, src: int, dst: int) -> list[str]:
@@ -102,25 +109,32 @@ def next_run_prefetch_lines(shape, src: int, dst: int) -> list[str]:
     return out
 
 
-def collide_lines(G: int, dst: int) -> list[str]:
-    """Kernel body lines (12-space indent): TRT collision with Guo forcing from the locals of
-    pull_and_moments_lines and the rates omp, omm (sp, sm = 1 - omega / 2), written to copy
-    `dst`. Shared by the constant-tau and the rheology generators."""
-    out = ["            usq = 1.5 * (ux * ux + uy * uy + uz * uz)",
-           "            uF = ux * Fx + uy * Fy + uz * Fz"]
+def collide_lines(G: int, dst: int, indent: str = "            ", rates=("omp", "omm", "sp", "sm"),
+                  store=None) -> list[str]:
+    """Kernel body lines: TRT collision with Guo forcing from the locals of moments_lines and
+    the rates named by `rates` (omega+, omega-, and 1 - omega / 2 of each), written to copy
+    `dst` at cell `n` (or where `store(q)`, source text, says). BGK is TRT with omega- =
+    omega+. The one source of the collision: the constant-tau, rheology and free-surface
+    interface kernels are generated from it, so a cell collides to the same bits whichever
+    kernel takes it."""
+    wp, wm, sp, sm = rates
+    if store is None:
+        store = lambda q: f"n + np.uint64({(dst * 19 + q) * G})"  # noqa: E731
+    i = indent
+    out = [f"{i}usq = 1.5 * (ux * ux + uy * uy + uz * uz)",
+           f"{i}uF = ux * Fx + uy * Fy + uz * Fz"]
     w0 = float(W[0])
-    out.append(f"            F[n + np.uint64({dst * 19 * G})] = f0 - omp * (f0 - {w0!r} * rho * (1.0 - usq))"
-               f" - sp * {3 * w0!r} * uF")
+    out.append(f"{i}F[{store(0)}] = f0 - {wp} * (f0 - {w0!r} * rho * (1.0 - usq)) - {sp} * {3 * w0!r} * uF")
     for q, p in PAIRS:
         w = float(W[q])
-        out += [f"            cu = {_dot(q, ('ux', 'uy', 'uz'))}",
-                f"            cF = {_dot(q, ('Fx', 'Fy', 'Fz'))}",
-                f"            cp = omp * (0.5 * (f{q} + f{p}) - {w!r} * rho * (1.0 + 4.5 * cu * cu - usq))",
-                f"            cm = omm * (0.5 * (f{q} - f{p}) - {3 * w!r} * rho * cu)",
-                f"            sP = sp * {w!r} * (9.0 * cu * cF - 3.0 * uF)",
-                f"            sM = sm * {3 * w!r} * cF",
-                f"            F[n + np.uint64({(dst * 19 + q) * G})] = f{q} - cp - cm + sP + sM",
-                f"            F[n + np.uint64({(dst * 19 + p) * G})] = f{p} - cp + cm + sP - sM"]
+        out += [f"{i}cu = {_dot(q, ('ux', 'uy', 'uz'))}",
+                f"{i}cF = {_dot(q, ('Fx', 'Fy', 'Fz'))}",
+                f"{i}cp = {wp} * (0.5 * (f{q} + f{p}) - {w!r} * rho * (1.0 + 4.5 * cu * cu - usq))",
+                f"{i}cm = {wm} * (0.5 * (f{q} - f{p}) - {3 * w!r} * rho * cu)",
+                f"{i}sP = {sp} * {w!r} * (9.0 * cu * cF - 3.0 * uF)",
+                f"{i}sM = {sm} * {3 * w!r} * cF",
+                f"{i}F[{store(q)}] = f{q} - cp - cm + sP + sM",
+                f"{i}F[{store(p)}] = f{p} - cp + cm + sP - sM"]
     return out
 
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from parlbm.kernels.boundary import (cell_density, cell_moments, gas_link, gas_link_density, prefetch_cell,
                                      sum_lines, surface_plane)
-from parlbm.kernels.codegen import _dot
+from parlbm.kernels.codegen import collide_lines, moments_lines
 from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
 from parlbm.rheology import P_MAGIC, P_TAU0
@@ -136,28 +136,22 @@ interface_exchange.__doc__ = """Mass exchange and gas reconstruction of the list
     a fluid cell."""
 
 
-def _lin(q: int, v: tuple) -> str:
-    """c_q . v as source text with the zero terms left out (codegen._dot; "0.0" for q = 0):
-    the same bits as the full sum (adding a zero product and multiplying by +-1 are exact)."""
-    return _dot(q, v) if q else "0.0"
-
-
 def _collide_lines() -> list[str]:
     """Body lines (8-space indent) colliding interface cell x from its pulled populations
-    f0..f18 into F copy `dst`: TRT (BGK when omm == omp) with Guo forcing, the same operations
-    in the same order as the loop over q they replaced (the same bits)."""
+    f0..f18 into F copy `dst`: the moments and the TRT + Guo collision of the stream-collide
+    kernels (codegen.moments_lines, codegen.collide_lines: one source, the same bits), with
+    the interface's own force switch and relaxation time."""
     L = []
     L.append("        nfluid = 0")  # counted without a branch per neighbour (their flags are random)
     L += [f"        nfluid += flag[x - {_off_src(q)}] == FLUID" for q in range(1, 19)]
-    L += sum_lines("        ")
     L += [
         "        # Interface cells with no fluid neighbour (droplets, film tips) cannot move their mass",
         "        # by themselves; under gravity alone their velocity would grow without bound, so they",
         "        # take no body force and move with their neighbours.",
         "        g_on = 1.0 if nfluid > 0 else 0.0",
-        "        Fx = rho * gx * g_on",
-        "        Fy = rho * gy * g_on",
-        "        Fz = rho * gz * g_on",
+        "        gxl = gx * g_on",
+        "        gyl = gy * g_on",
+        "        gzl = gz * g_on",
         "        wp = omp",
         "        wm = omm",
         "        if model_id >= 0:",
@@ -177,26 +171,11 @@ def _collide_lines() -> list[str]:
         "            clipped[t] = 0",
         "            wp = 1.0 / tl",
         "            wm = 1.0 / (0.5 + rparams[P_MAGIC] / (tl - 0.5)) if trt else wp",
-        "        ux = (jx + 0.5 * Fx) / rho",
-        "        uy = (jy + 0.5 * Fy) / rho",
-        "        uz = (jz + 0.5 * Fz) / rho",
-        "        uF = ux * Fx + uy * Fy + uz * Fz",
         "        sp = 1.0 - 0.5 * wp",
         "        sm = 1.0 - 0.5 * wm",
-        "        u2 = 1.5 * (ux * ux + uy * uy + uz * uz)",
     ]
-    u, fv = ("ux", "uy", "uz"), ("Fx", "Fy", "Fz")
-    for q in range(19):
-        w = float(W[q])
-        qb = int(OPPOSITE[q])
-        L += [f"        cu = {_lin(q, u)}",
-              f"        cb = {_lin(qb, u)}",
-              f"        cF = {_lin(q, fv)}",
-              f"        eq = {w!r} * rho * (1.0 + 3.0 * cu + 4.5 * cu * cu - u2)",
-              f"        eqb = {w!r} * rho * (1.0 + 3.0 * cb + 4.5 * cb * cb - u2)",
-              f"        F[dst + {q} * G + x] = (f{q} - wp * (0.5 * (f{q} + f{qb}) - 0.5 * (eq + eqb))"
-              f" - wm * (0.5 * (f{q} - f{qb}) - 0.5 * (eq - eqb))"
-              f" + sp * {w!r} * (9.0 * cu * cF - 3.0 * uF) + sm * {w!r} * 3.0 * cF)"]
+    L += moments_lines("        ", ("gxl", "gyl", "gzl"))
+    L += collide_lines(0, 0, "        ", ("wp", "wm", "sp", "sm"), store=lambda q: f"dst + {q} * G + x")
     return L
 
 
