@@ -127,6 +127,7 @@ COVERAGE = {
     "sim.callback_seconds": "timing only (where the time went)",
     "timestep.laps.seconds": "timing only (where the time went)",
     "timestep.laps._t": "timing only (where the time went)",
+    "timestep.exchange_seconds": "timing only (imbalance: the time in halo exchanges)",
     "fs.h_tau.arr": "the halo exchange's view of fluid.tau_field",
     "sim.stop_step": "a parameter of the restarted run: time.end (which may change) or --steps",
     "compute_seconds": "timing only (mlups, imbalance)",

@@ -123,10 +123,22 @@ class Fluid:
         self.prepare()
 
     def prepare(self):
-        """Exchange ghosts of the current copy and fill its solid slots. Collective.
-        Sets `pending_inflow`: the mass the next streaming brings in through open faces."""
+        """Exchange ghosts of the current copy and fill its solid slots. Collective."""
+        self.halos[self.parity].exchange()
+        self.fill_walls()
+
+    def start(self):
+        """Start the population halo exchange of the current copy (finish(): wait for it)."""
+        self.halos[self.parity].start()
+
+    def finish(self):
+        self.halos[self.parity].finish()
+
+    def fill_walls(self):
+        """Fill the solid slots of the current copy (after its halo exchange, which would
+        overwrite ghost slots). Sets `pending_inflow`: the mass the next streaming brings in
+        through open faces. Local."""
         p = self.parity
-        self.halos[p].exchange()
         self.links.fill(self.F, p * Q * self.G, self.G, self.flag)
         self.pending_inflow = self.links.inflow(self.F, p * Q * self.G, self.G, self.flag)
 

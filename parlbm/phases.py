@@ -46,8 +46,8 @@ SLOTS = (
 
 
 class Piece:
-    """A named piece of work of a time step, and the halo exchanges (HaloExchange objects,
-    started together, then finished) that must follow it. `name` None: not timed on its own
+    """A named piece of work of a time step, and the halo exchanges (objects with start() and
+    finish(), e.g. HaloExchange; started together, then finished) that must follow it. `name` None: not timed on its own
     (its time is left out of the table: trivial work, or a phase with its own timers)."""
 
     __slots__ = ("name", "work", "exchanges")
@@ -58,10 +58,13 @@ class Piece:
 
 class TimeStep:
     """The ordered pieces of the phases; `advance()` runs them once and times each named piece
-    into `laps`. Collective when a piece is (halo exchanges)."""
+    into `laps`, and the time spent in the halo exchanges (waiting for neighbours, packing)
+    into `exchange_seconds`: a rank's work is the rest (the imbalance column). Collective when
+    a piece is (halo exchanges)."""
 
     def __init__(self, phases, laps=None):
         self.laps = laps if laps is not None else Laps()
+        self.exchange_seconds = 0.0
         by_slot = [ph.pieces() for ph in phases]
         unknown = {s for d in by_slot for s in d} - set(SLOTS)
         if unknown:
@@ -75,10 +78,12 @@ class TimeStep:
             if pc.work is not None:
                 pc.work()
             if pc.exchanges:
+                t = _time.perf_counter()
                 for h in pc.exchanges:
                     h.start()
                 for h in pc.exchanges:
                     h.finish()
+                self.exchange_seconds += _time.perf_counter() - t
             if pc.name is None:
                 laps.skip()
             else:
@@ -234,8 +239,9 @@ class FluidPhase(Phase):
         fl = self.fluid
         return {"collide": [Piece(fl.LAP_COLLIDE, fl.collide_runs)],
                 "swap": [Piece(None, fl.swap)],
-                # prepare: the population halo of the new copy, then the wall links' slots
-                "boundaries": [Piece(fl.LAP_PREPARE, fl.prepare)],
+                # the population halo of the new copy (the Fluid exchanges its current copy),
+                # then the wall links' slots
+                "boundaries": [Piece(fl.LAP_PREPARE, None, (fl,)), Piece(fl.LAP_PREPARE, fl.fill_walls)],
                 "checks": [Piece(None, self._check_now)]}
 
     def _check_now(self):
@@ -554,6 +560,22 @@ class GranularPhase(Phase):
 
     def roots(self):
         return (self.granular,)
+
+
+NOTHING_TO_SIMULATE = "the scene has neither [fluid] nor [particles]: nothing to simulate"
+
+
+def unsupported(scene):
+    """Why this build cannot run `scene` (a UserError), or None: the combinations of phases
+    that do not exist yet. Not collective."""
+    from parlbm.errors import UserError
+
+    if scene.fluid is None and not scene.has_particles:
+        return UserError(NOTHING_TO_SIMULATE)
+    if scene.fluid is not None and scene.has_particles:
+        return UserError("fluid-particle coupling is not available yet: a scene with [fluid] and [particles] "
+                         "cannot run in this build")
+    return None
 
 
 def build(run):

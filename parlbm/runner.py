@@ -92,9 +92,11 @@ class Run:
 
     # -- physics -------------------------------------------------------------------------
     def _advance(self):
-        t = _time.perf_counter()
+        """One step; `compute_seconds` books this rank's work, the time in halo exchanges
+        (waiting for the neighbours) left out."""
+        t, ex = _time.perf_counter(), self.timestep.exchange_seconds
         self.timestep.advance()
-        self.compute_seconds += _time.perf_counter() - t
+        self.compute_seconds += _time.perf_counter() - t - (self.timestep.exchange_seconds - ex)
 
     def check_stability(self, moments=None):
         """Stop the run (InstabilityError on every rank) on NaN or runaway speed. Collective."""
@@ -354,18 +356,14 @@ class Run:
 GranularRun = Run  # a dry granular scene is a Run whose only phase is the granular one
 
 
-NOTHING_TO_SIMULATE = "the scene has neither [fluid] nor [particles]: nothing to simulate"
+NOTHING_TO_SIMULATE = phases.NOTHING_TO_SIMULATE
 
 
 def unsupported(scene):
     """Why this build cannot run `scene` (a UserError), or None. `check` and `run` both ask,
-    so they give the same verdict. Not collective."""
-    if scene.fluid is None and not scene.has_particles:
-        return UserError(NOTHING_TO_SIMULATE)
-    if scene.fluid is not None and scene.has_particles:
-        return UserError("fluid-particle coupling is not available yet: a scene with [fluid] and [particles] "
-                         "cannot run in this build")
-    return None
+    so they give the same verdict (parlbm.phases decides: it knows which phases exist). Not
+    collective."""
+    return phases.unsupported(scene)
 
 
 def make_run(scene, comm, out_dir=None, progress=True):
