@@ -126,9 +126,12 @@ class Links:
         self.sx, self.sy, self.sz = cell_strides(flag.shape)
         self.shape = tuple(int(v) for v in flag.shape)
         # Every non-solid interior cell gets its links (gas cells too: a free surface may
-        # reach them later); solids are static, so the list is built once.
+        # reach them later; particle cells too: a particle moves on and leaves them fluid);
+        # walls and obstacles are static, so the list is built once and does not depend on
+        # where the particles are. fill and the forces skip the links of cells that are not
+        # fluid or interface now.
         fluid = np.zeros(flag.shape, dtype=bool, order="F")
-        fluid[1:-1, 1:-1, 1:-1] = (flag[1:-1, 1:-1, 1:-1] != SOLID) & (flag[1:-1, 1:-1, 1:-1] != PARTICLE)
+        fluid[1:-1, 1:-1, 1:-1] = flag[1:-1, 1:-1, 1:-1] != SOLID
         flat_flag = flag.ravel(order="F")
         cells = np.flatnonzero(fluid.ravel(order="F"))
         xs, qs = [], []
@@ -155,7 +158,7 @@ class Links:
             stride = np.array([self.sx, self.sy, self.sz])[axis]
             s = y[special] + inward * stride
             ok = (s >= 0) & (s < flat_flag.size)
-            ok[ok] &= (flat_flag[s[ok]] != SOLID) & (flat_flag[s[ok]] != PARTICLE)
+            ok[ok] &= flat_flag[s[ok]] != SOLID  # fill_links checks at each fill that s is liquid
             src = np.where(ok, s, -1)
             self.src[special] = src
             mirrored = MIRROR[self.q[special], axis]

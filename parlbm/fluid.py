@@ -101,6 +101,20 @@ class Fluid:
         self.links = boundaries.Links(self.flag, self.bid, self.table)
         self.fluid_cells = int(self.run_len.sum())
 
+    def rebuild_runs(self):
+        """Recompute the fluid runs from the flag field, keeping the links: after particle
+        cells (flags.PARTICLE) were set or cleared (the coupling's map), which leave the wall
+        links as they are (boundaries.Links). The arrays of rebuild(), in a fraction of its
+        time (kernels.boundary.flag_runs). Local."""
+        nx, ny, nz = self.shape
+        cap = max(1, (nz - 2) * (ny - 2) * (nx // 2))
+        if getattr(self, "_run_buf", None) is None or self._run_buf[0].size < cap:
+            self._run_buf = (np.zeros(cap, np.int64), np.zeros(cap, np.int64))
+        n, cells = kb.flag_runs(self.flag, boundaries.FLUID, *self._run_buf)
+        self.run_start, self.run_len = self._run_buf[0][:n].copy(), self._run_buf[1][:n].copy()
+        self.run_chunk = boundaries.run_chunks(self.run_len)
+        self.fluid_cells = int(cells)
+
     def set_runs(self, run_start, run_len, fluid_cells):
         """Take the runs of cells the stream-collide kernels update (flat start index and
         length) from a phase that changes the flags every step (the free surface). Local."""

@@ -17,7 +17,7 @@ to no-slip.) F layout and cell numbering (x fastest): see codegen.py; `base` = 1
 import numba
 import numpy as np
 
-from parlbm.flags import FLUID, GAS, INTERFACE, SOLID
+from parlbm.flags import FLUID, GAS, INTERFACE, PARTICLE, SOLID
 from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
 
@@ -149,6 +149,34 @@ def chunk_runs(run_len, nchunks, out):
     return n + 1
 
 
+@numba.njit(cache=True)
+def flag_runs(flag, value, run_start, run_len):
+    """Runs of consecutive `value` cells along x in the interior of the ghosted flag field
+    (3-D, x fastest): flat start index and length, ordered by (k, j, i); the arrays of
+    boundaries.fluid_runs, bit for bit, in a few hundred microseconds at 64^3. Writes
+    run_start, run_len (capacity at least (nz - 2) (ny - 2) (nx // 2)); returns the number of
+    runs and the number of cells in them."""
+    nx, ny, nz = flag.shape
+    n = 0
+    cells = 0
+    for k in range(1, nz - 1):
+        for j in range(1, ny - 1):
+            row = nx * (j + ny * k)
+            i = 1
+            while i < nx - 1:
+                if flag[i, j, k] != value:
+                    i += 1
+                    continue
+                s = i
+                while i < nx - 1 and flag[i, j, k] == value:
+                    i += 1
+                run_start[n] = row + s
+                run_len[n] = i - s
+                cells += i - s
+                n += 1
+    return n, cells
+
+
 @numba.njit(parallel=True, cache=True)
 def fill_no_slip_runs(F, base, G, run_q, run_start, run_len, chunk, off):
     """No-slip bounce-back by runs: for run r, the link cells x = run_start[r] + t (t <
@@ -156,7 +184,8 @@ def fill_no_slip_runs(F, base, G, run_q, run_start, run_len, chunk, off):
     (q, x - c_q) of copy `base` gets f*_qb(x). off[q] is the flat offset of c_q. A wall
     normal to y or z gives runs as long as the block, so this is a plain copy; fill_links does
     the other kinds. Each slot is written once; threads take chunks of runs [chunk[c],
-    chunk[c + 1]) of about equal link counts. Gas cells get theirs too: nobody pulls them."""
+    chunk[c + 1]) of about equal link counts. Gas and particle cells get theirs too: nobody
+    pulls them."""
     for c in numba.prange(chunk.shape[0] - 1):
         for r in range(chunk[c], chunk[c + 1]):
             q = run_q[r]
@@ -196,7 +225,7 @@ def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, lin
                 prefetch_write(F, base + q * G + link_x[l] - (_C[q, 0] * sx + _C[q, 1] * sy + _C[q, 2] * sz))
         x0 = link_x[cell_start[c]]
         fx = flag[x0]
-        if fx != FLUID and fx != INTERFACE:  # gas (free surface): nobody pulls through these links now
+        if fx != FLUID and fx != INTERFACE:  # gas or particle: nobody pulls through these links now
             continue
         interface = fs and fx == INTERFACE
         dm = 0.0
@@ -249,8 +278,9 @@ def fill_links(F, base, G, sx, sy, sz, cells, cell_start, link_x, link_code, lin
 @numba.njit(inline="always")
 def _link_momentum(F, base, G, sx, sy, sz, x, q, flag, fs, rho_gas):
     """Momentum link (x, q) moves into the solid along c_qb: f*_qb(x) + f_q(y); with a free
-    surface (fs) relative to the gas pressure, and 0 from a gas cell (see link_forces)."""
-    if fs and flag[x] == GAS:
+    surface (fs) relative to the gas pressure, and 0 from a gas cell (see link_forces) and from
+    a particle cell (its wall links are kept for when the particle has moved on)."""
+    if (fs and flag[x] == GAS) or flag[x] == PARTICLE:
         return 0.0
     y = x - (_C[q, 0] * sx + _C[q, 1] * sy + _C[q, 2] * sz)
     m = F[base + _OPP[q] * G + x] + F[base + q * G + y]
