@@ -300,6 +300,26 @@ def _unsupported(scene):
 
 # --------------------------------------------------------------------------- check
 
+def memory_rows(est, scene) -> list[tuple[str, str]]:
+    """Check-table rows: the memory of each phase per interior cell of the largest block and
+    per particle it owns (every array the phase allocates, parlbm.phases; a test compares
+    them with the arrays of a built run)."""
+    from parlbm.units import particle_count
+
+    cells = math.prod(est.block)
+    ph = est.phases
+    rows = []
+    per_cell = [(k, v) for k, v in ph.items() if k != "granular"]
+    if per_cell:
+        rows.append(("memory per cell (B)", ", ".join(f"{k} {v / cells:.0f}" for k, v in per_cell)
+                     + f"  (total {sum(v for _, v in per_cell) / cells:.0f})"))
+    n = particle_count(scene)
+    if "granular" in ph and n:
+        owned = -(-n // est.ranks)
+        rows.append(("memory per grain (B)", f"granular {ph['granular'] / owned:.0f}  ({owned} per rank)"))
+    return rows
+
+
 def report(scene, params: LatticeParams, verdicts, memory=None) -> list[str]:
     """The lines of the check table, the verdict lines and the final verdict.
     memory: (units.MemoryEstimate, ranks on the node, limit bytes or None, source) or None."""
@@ -339,6 +359,7 @@ def report(scene, params: LatticeParams, verdicts, memory=None) -> list[str]:
             ("memory on a node (MB)", f"{node_ranks * est.per_rank / 1e6:.1f} for {node_ranks} rank(s), "
                                       + (f"{limit / 1e6:.1f} available ({source})" if limit else "available: unknown")),
         ]
+        rows += memory_rows(est, scene)
     if scene.particles is not None:
         p = scene.particles
         rows.append(("particles", f"{len(p.groups)} group(s), {len(p.particles)} explicit"))

@@ -78,7 +78,8 @@ class FreeSurface:
         self.rho_in = np.zeros(fl.G)  # density each interface cell streams in (interface_exchange, for mark)
         self.nconv = 0  # interface cells marked to convert in this step (mark -> the band)
         self.band = self.band_buf[:0]  # cells around the conversions of this step
-        fl.links.attach_free_surface(self.wall_dm, self.flat["phi"], RHO_GAS, fl.g)
+        # views: the arrays stay the free surface's (phases.memory_by_phase counts them here)
+        fl.links.attach_free_surface(self.wall_dm.view(), self.flat["phi"], RHO_GAS, fl.g)
 
     # -- set-up ------------------------------------------------------------------------------
     def initialise(self, fill, rho, u=(0.0, 0.0, 0.0)):

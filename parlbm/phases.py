@@ -31,12 +31,15 @@ from parlbm import boundaries
 from parlbm.timing import Laps
 
 # The order of a time step. A piece goes into the slot where its inputs are ready:
+# the coupling's map comes after the swap (it moves the fluid of the cells the particles cover
+# and refills those they uncover in the copy just written) and before the population halo
+# ("boundaries"): that one exchange takes the refilled cells to the neighbours' ghosts.
 SLOTS = (
-    "map",           # coupling: particles onto the lattice (cells covered / uncovered, links)
     "pre-collide",   # free surface: interface mass exchange, gas slots the stream-collide pulls
     "collide",       # fluid: stream-collide of the fluid runs (copy parity -> 1 - parity)
     "post-collide",  # free surface: the interface cells the runs do not take
     "swap",          # fluid: the written copy becomes the current one
+    "map",           # coupling: particles onto the lattice (cells covered / uncovered, links, runs)
     "surface",       # free surface: cell conversions, flags, runs
     "boundaries",    # fluid: population halo, wall links (then coupling: moving links)
     "forces",        # coupling: hydrodynamic force and torque on the particles
@@ -93,27 +96,20 @@ class TimeStep:
         return [pc.name for pc in self.pieces if pc.name is not None]
 
 
-def owned_bytes(objects, seen_buf=None) -> int:
-    """Bytes of the numpy arrays reachable from `objects` through attributes of project
-    objects (parlbm, decomposition), lists, tuples and dicts; every buffer counted once
-    (views share their base), and none already in `seen_buf` (a set of buffer ids, updated).
-    What a phase has allocated, for the memory report."""
-    seen_obj = set()
-    seen_buf = set() if seen_buf is None else seen_buf
-    total = 0
-
-    def base_of(a):
-        while isinstance(a.base, np.ndarray):
-            a = a.base
-        return a
+def reachable_buffers(objects, barrier=frozenset()) -> dict:
+    """{id: (bytes, direct)} of the numpy buffers reachable from `objects` through attributes
+    of project objects (parlbm, decomposition), lists, tuples and dicts, without entering the
+    objects whose id is in `barrier` (other phases' roots); a view counts as its base buffer,
+    `direct` says whether the base itself was reached (not only views of it)."""
+    seen_obj = set(barrier)
+    found = {}
 
     def visit(v, depth):
-        nonlocal total
         if isinstance(v, np.ndarray):
-            b = base_of(v)
-            if id(b) not in seen_buf:
-                seen_buf.add(id(b))
-                total += b.nbytes
+            direct = not isinstance(v.base, np.ndarray)
+            while isinstance(v.base, np.ndarray):
+                v = v.base
+            found[id(v)] = (v.nbytes, direct or found.get(id(v), (0, False))[1])
             return
         if depth <= 0 or id(v) in seen_obj:
             return
@@ -131,8 +127,28 @@ def owned_bytes(objects, seen_buf=None) -> int:
                 visit(x, depth - 1)
 
     for o in objects:
-        visit(o, 6)
-    return total
+        seen_obj.discard(id(o))
+        visit(o, 8)
+    return found
+
+
+def memory_by_phase(phases) -> list:
+    """[(phase name, bytes)] of what each phase allocated on this rank: the buffers reachable
+    from its roots (not entering the other phases' roots). A buffer several phases reach is
+    counted once: for the first that holds the array itself, else for the first that holds a
+    view of it (the free surface holds views of the fluid's populations and flags; the fluid
+    holds views of the runs the free surface builds). Local."""
+    roots = [tuple(ph.roots()) for ph in phases]
+    barrier = frozenset(id(o) for r in roots for o in r)
+    owner, size, held = {}, {}, {}
+    for i, r in enumerate(roots):
+        for b, (n, direct) in reachable_buffers(r, barrier).items():
+            if b not in owner or (direct and not held[b]):
+                owner[b], size[b], held[b] = i, n, direct
+    out = [0] * len(phases)
+    for b, i in owner.items():
+        out[i] += size[b]
+    return [(ph.name, out[i]) for i, ph in enumerate(phases)]
 
 
 class Phase:
@@ -187,7 +203,7 @@ class Phase:
         return {}
 
     def roots(self) -> tuple:
-        """The objects holding this phase's arrays (Run.memory walks them). Local."""
+        """The objects holding this phase's arrays (memory_by_phase walks them). Local."""
         return ()
 
 
@@ -499,9 +515,15 @@ class GranularPhase(Phase):
         self.count = self.granular.diagnostics()["particle_count"]  # updated at each series row
         self._flag = None
 
+    substeps = 1  # DEM steps per run step (the coupling sets it: Granular.substeps)
+
     def pieces(self):
         # DEM books its own timers (neighbour, forces, integration, communication)
-        return {"particles": [Piece(None, self.granular.step)]}
+        return {"particles": [Piece(None, self._steps)]}
+
+    def _steps(self):
+        for _ in range(self.substeps):
+            self.granular.step()
 
     def series(self, interval):
         g = self.granular
@@ -562,7 +584,199 @@ class GranularPhase(Phase):
         return (self.granular,)
 
 
+class CouplingPhase(Phase):
+    """Fluid-particle coupling (parlbm.coupling.Coupling): the particles are moving solids of
+    the lattice (moving bounce-back, momentum exchange, covered and uncovered cells), and
+    each run step of the fluid's dt is one lattice-Boltzmann step followed by `substeps` DEM
+    steps (Granular.substeps) with the hydrodynamic force and torque of that step held fixed
+    (HYDRO = "held"; "averaged": the mean of this step's and the last step's, measured, see
+    tests/test_coupling_run.py). Buoyancy comes from the fluid's pressure on the links: the
+    fluid carries gravity, the DEM the grains' full weight.
+
+    Pieces: "map" (ghost copies of the particles near the block faces, the map, the fluid
+    runs), "boundaries" (after the fluid's halo exchange and wall links: the moving links'
+    slots and their momentum exchange in one pass), "forces" (the per-particle sums, exact
+    fixed point over the links and cells of every rank (Coupling.forces_fixed,
+    Migrator.return_sums), plus the normal lubrication corrections with the other grains and
+    the walls, into Granular.hydro_force / hydro_torque)."""
+
+    name = "coupling"
+    columns = ("hydro_force_x", "hydro_force_y", "hydro_force_z")
+    HYDRO = "held"  # "averaged" keeps the last step's force by id on each rank: not rank-invariant
+    LUBRICATION = True
+    CHECKPOINT_COVERAGE = {
+        "mapped": "state coupling/mapped (the particles as the last map put them on the lattice); "
+                  "flags, cells and links are re-derived from it",
+        "ghost_ids": "scratch of one step (map -> forces)",
+        "rows": "scratch of one step (map -> forces)",
+        "prev": "HYDRO averaged only (not kept: a restart holds the force of its first step)",
+    }
+    GHOST = np.dtype([("id", np.int64), ("x", np.float64, 3), ("x0", np.float64, 3), ("v", np.float64, 3),
+                      ("w", np.float64, 3), ("q", np.float64, 4), ("radius", np.float64), ("shape", np.int64),
+                      ("m", np.float64)])
+
+    def __init__(self, run, fluid_phase, granular_phase):
+        from parlbm.coupling import Coupling
+
+        self.run = run
+        self.fluid = fluid_phase.fluid
+        self.granular_phase = granular_phase
+        g = self.granular = granular_phase.granular
+        p = run.units
+        self.dx, self.dt = p.dx, p.dt
+        self.cp = Coupling(self.fluid, g.shapes)
+        granular_phase.substeps = g.substeps(p.dt)
+        s = g.store
+        sh = g.shapes
+        rmax = float(np.max(s.radius[:s.n] * sh.bound[s.shape[:s.n]])) if s.n else 0.0
+        rmax = run.comm.allreduce(rmax, op=_max())
+        # particles whose bounding sphere can reach a block's ghost layer, and their
+        # lubrication partners (gaps below LUB_H_C), are on that block
+        self.width = 2.0 * rmax + 2.0 * self.dx
+        self.mu = (self.fluid.tau - 0.5) / 3.0  # lattice dynamic viscosity (rho = 1)
+        wp, wn, _ = g.walls
+        self.walls = (np.ascontiguousarray(wn, dtype=np.float64),
+                      np.einsum("ka,ka->k", wn, wp / self.dx)) if len(wn) else None
+        self.mapped = None
+        self.ghost_ids = np.zeros(0, np.int64)
+        self.rows = None
+        self.prev = {}
+        self.substeps = granular_phase.substeps
+        # the particles of the initial state on the lattice
+        self._map()
+        self.fluid.prepare()
+        self.cp.fill()
+
+    # -- time step -----------------------------------------------------------------------
+    def pieces(self):
+        cp = self.cp
+        return {"map": [Piece("coupling: map", self._map)],
+                "boundaries": [Piece("coupling: moving links", cp.fill)],
+                "forces": [Piece("coupling: force sums, lubrication", self._forces)]}
+
+    def _gather(self):
+        """The rows to map: the owned particles and the ghost copies of the particles of the
+        neighbouring blocks that can reach this block, once each, in id order, in lattice
+        units. Positions are the owner's (unshifted: the map makes the periodic images), so a
+        particle has the same bits on every rank. Collective."""
+        g = self.granular
+        s, n = g.store, g.store.n
+        rec = np.empty(n, self.GHOST)
+        rec["id"], rec["x"], rec["x0"] = s.id[:n], s.x[:n], s.x[:n]
+        rec["v"], rec["w"], rec["q"] = s.v[:n], s.w[:n], s.q[:n]
+        rec["radius"], rec["shape"], rec["m"] = s.radius[:n], s.shape[:n], s.m[:n]
+        ghosts = g.mig.ghosts(s.x[:n], self.width, lambda rows: rec[rows]) if g.mig.links else rec[:0]
+        self.ghost_ids = np.ascontiguousarray(ghosts["id"])
+        both = np.concatenate([rec, ghosts])
+        ids = both["id"]
+        order = np.argsort(ids, kind="stable")  # owned rows first among copies of one id
+        first = np.ones(len(order), bool)
+        first[1:] = ids[order][1:] != ids[order][:-1]
+        take = order[first]
+        self.rows = take  # < n: owned row; else ghost row take - n
+        sel = both[take]
+        d = self.dx
+        return {"id": sel["id"], "x": sel["x0"] / d, "q": sel["q"], "v": sel["v"] * (self.dt / d),
+                "w": sel["w"] * self.dt, "shape": sel["shape"], "radius": sel["radius"] / d,
+                "m": self.run.units.mass_lattice(sel["m"])}
+
+    def _map(self, rows=None):
+        m = self._gather() if rows is None else rows
+        changed = self.cp.map(m["x"], m["q"], m["v"], m["w"], m["shape"], m["radius"], m["id"])
+        self.mapped = m
+        if changed or rows is not None:
+            self.fluid.rebuild_runs()
+
+    def _forces(self):
+        """Hydrodynamic force and torque on the owned particles (SI) into the DEM. Collective."""
+        g, cp, p = self.granular, self.cp, self.run.units
+        n = g.store.n
+        terms = cp.forces_fixed().astype(np.float64)  # integer valued: exact in return_sums
+        own = self.rows < n
+        tot = g.mig.return_sums(g.store.id[:n], self.rows[own], terms[own], self.ghost_ids, self.rows[~own] - n,
+                                terms[~own]) if g.mig.links else self._own_sums(terms, self.rows, n)
+        force, torque = cp.fixed_value(tot)
+        if self.LUBRICATION:
+            lf, lt = cp.lubrication(self.mu, self.walls, mass=self.mapped["m"])
+            at = np.empty(n, np.int64)
+            at[self.rows[own]] = np.flatnonzero(own)
+            force = force + lf[at]
+            torque = torque + lt[at]
+        force, torque = p.force_si(force), p.torque_si(torque)
+        if self.HYDRO == "averaged":
+            ids = g.store.id[:n]
+            now = (force, torque)
+            old = [self.prev.get(int(i)) for i in ids]
+            f_old = np.array([o[0] if o is not None else f for o, f in zip(old, force)]).reshape(-1, 3)
+            t_old = np.array([o[1] if o is not None else t for o, t in zip(old, torque)]).reshape(-1, 3)
+            self.prev = {int(i): (f, t) for i, f, t in zip(ids, *now)}
+            force, torque = 0.5 * (force + f_old), 0.5 * (torque + t_old)
+        g.hydro_force[:] = force
+        g.hydro_torque[:] = torque
+
+    @staticmethod
+    def _own_sums(terms, rows, n):
+        """Without neighbours (one block, no periodic axis) every row is owned, once."""
+        out = np.zeros((n, terms.shape[1]))
+        out[rows] = terms
+        return out
+
+    # -- registry ------------------------------------------------------------------------------
+    def series(self, interval):
+        from parlbm.diagnostics import exact_sum
+
+        hf = self.granular.hydro_force
+        return {f"hydro_force_{a}": exact_sum(self.run.comm, hf[:, k]) for k, a in enumerate("xyz")}
+
+    def state(self):
+        """The particles as the last map took them (owned rows; lattice units): the flags,
+        cells and links of the step are re-derived from them on restart (the DEM has moved the
+        particles on since)."""
+        m, n = self.mapped, self.granular.store.n
+        own = self.rows < n
+        return {"coupling/mapped": ("particles", {k: np.ascontiguousarray(v[own]) for k, v in m.items()})}
+
+    def load_state(self, state):
+        """Clear the particle cells, then map the particles of the checkpoint (every rank reads
+        them all) onto the loaded populations: the flags, cells, links and runs of the step the
+        checkpoint was written at. Collective."""
+        fl, cp = self.fluid, self.cp
+        fl.flag[fl.flag == boundaries.PARTICLE] = boundaries.FLUID
+        cp.pid[:] = -1
+        cp.n_cells = 0
+        cols = state["coupling/mapped"][1]
+        order = np.argsort(cols["id"], kind="stable")
+        rows = {k: np.ascontiguousarray(np.asarray(v)[order]) for k, v in cols.items()}
+        self._map(rows)
+        s = self.granular.store
+        ids = s.id[:s.n]
+        at = np.searchsorted(ids[np.argsort(ids)], rows["id"]) if s.n else np.zeros(len(rows["id"]), np.int64)
+        own = (at < s.n) & (ids[np.argsort(ids)][np.minimum(at, max(s.n - 1, 0))] == rows["id"]) if s.n else at < 0
+        self.rows = np.where(own, np.argsort(ids)[np.minimum(at, max(s.n - 1, 0))] if s.n else 0,
+                             s.n + np.arange(len(own)))
+
+    def restored(self):
+        """After the fluid's halo exchange and wall links: the moving links. Collective."""
+        book = (self.cp.book_links, self.cp.book_links_fixed)
+        self.cp.fill()
+        self.cp.book_links, self.cp.book_links_fixed = book
+
+    def kernels(self):
+        from parlbm.kernels import coupling as kc
+
+        return [], [kc.map_cells, kc.build_links, kc.fill_and_force, kc.covered_transfer, kc.neighbour_density,
+                    kc.refill]
+
+    def info(self):
+        return {"dem_substeps": self.substeps}
+
+    def roots(self):
+        return (self.cp,)
+
+
 NOTHING_TO_SIMULATE = "the scene has neither [fluid] nor [particles]: nothing to simulate"
+FREE_SURFACE_PARTICLES = ("particles in a free-surface flow ([[fluid.fill]] regions with [particles]) are not "
+                          "available yet: the coupling runs with a domain full of liquid (no [[fluid.fill]])")
 
 
 def unsupported(scene):
@@ -572,9 +786,8 @@ def unsupported(scene):
 
     if scene.fluid is None and not scene.has_particles:
         return UserError(NOTHING_TO_SIMULATE)
-    if scene.fluid is not None and scene.has_particles:
-        return UserError("fluid-particle coupling is not available yet: a scene with [fluid] and [particles] "
-                         "cannot run in this build")
+    if scene.fluid is not None and scene.has_particles and scene.fluid.fill:
+        return UserError(FREE_SURFACE_PARTICLES)
     return None
 
 
@@ -592,9 +805,16 @@ def build(run):
             phases.append(FreeSurfacePhase(fluid, run, fill))
         fluid.start()
     if scene.has_particles:
-        phases.append(GranularPhase(run))
-    # coupling: a phase of its own between the fluid's and the granular pieces (slots "map",
-    # "boundaries" and "forces"); a scene with [fluid] and [particles] is refused until then
+        granular = GranularPhase(run)
+        phases.append(granular)
+        if scene.fluid is not None:
+            if any(isinstance(ph, FreeSurfacePhase) for ph in phases):
+                from parlbm.errors import UserError
+
+                raise UserError(FREE_SURFACE_PARTICLES)
+            # after the fluid's phases: its pieces in the slots "map", "boundaries" (after the
+            # fluid's halo exchange and wall links) and "forces"
+            phases.append(CouplingPhase(run, fluid, granular))
     return phases
 
 

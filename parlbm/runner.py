@@ -60,13 +60,7 @@ class Run:
         self.grid = ProcessGrid(comm, p.shape, scene.domain.periodic, scene.parallel.grid, cuts)
         self.sub = Subdomain(self.grid)
         self.sim = None
-        self.phases = phases.build(self)
-        by = {type(ph).__name__: ph for ph in self.phases}
-        self.fluid = by["FluidPhase"].fluid if "FluidPhase" in by else None
-        self.rheology = self.fluid.rheology if self.fluid is not None else None
-        self.fs = by["FreeSurfacePhase"].fs if "FreeSurfacePhase" in by else None
-        self.granular = by["GranularPhase"].granular if "GranularPhase" in by else None
-        self.timestep = phases.TimeStep(self.phases)
+        self._build_phases()
         self.compute_seconds = 0.0
         self.particle_count = sum(ph.particle_count() for ph in self.phases)  # updated at each series row
         self.active_cells = 0
@@ -91,12 +85,74 @@ class Run:
         return next((ph for ph in self.phases if isinstance(ph, FluidPhase)), None)
 
     # -- physics -------------------------------------------------------------------------
+    def _build_phases(self, laps=None):
+        """The scene's phases on the current grid and subdomain, and the time step they
+        compose (timed into `laps`, new ones by default). Collective."""
+        self.phases = phases.build(self)
+        by = {type(ph).__name__: ph for ph in self.phases}
+        self.fluid = by["FluidPhase"].fluid if "FluidPhase" in by else None
+        self.rheology = self.fluid.rheology if self.fluid is not None else None
+        self.fs = by["FreeSurfacePhase"].fs if "FreeSurfacePhase" in by else None
+        self.granular = by["GranularPhase"].granular if "GranularPhase" in by else None
+        self.timestep = phases.TimeStep(self.phases, laps)
+
     def _advance(self):
         """One step; `compute_seconds` books this rank's work, the time in halo exchanges
-        (waiting for the neighbours) left out."""
+        (waiting for the neighbours) left out. The first step after a re-split (which loads
+        or compiles the kernels of the new block shape) is booked in `resplit_seconds`
+        instead, and counted in `excluded_steps`."""
         t, ex = _time.perf_counter(), self.timestep.exchange_seconds
         self.timestep.advance()
+        if self._exclude_next:
+            self._exclude_next = False
+            self.resplit_seconds += _time.perf_counter() - t
+            self.excluded_steps += 1
+            return
         self.compute_seconds += _time.perf_counter() - t - (self.timestep.exchange_seconds - ex)
+
+    # -- re-split (parlbm.balancer) ------------------------------------------------------
+    _exclude_next = False   # the next step is the first after a re-split
+    resplit_seconds = 0.0   # wall seconds of the re-splits on this rank (first steps after them included)
+    excluded_steps = 0      # steps left out of compute_seconds (the first after each re-split)
+    rebalance_count = 0     # re-splits done
+    CHECKPOINT_COVERAGE = {"_exclude_next": "timing only (a re-split's first step)",
+                           "resplit_seconds": "timing only", "excluded_steps": "timing only",
+                           "rebalance_count": "bookkeeping of this process (series column)"}
+
+    def resplit(self, cuts):
+        """Move the run onto the process grid with per-axis `cuts` (same dims), in memory:
+        every registered state entry goes to its new owner with MPI
+        (decomposition.redistribute), the phases are built on the new blocks and load it, and
+        re-derive their ghosts, lists and links (load_state + restored). The clock, the
+        schedules, the writers and the timers go on. Returns the wall seconds it took (the
+        largest over the ranks). Collective."""
+        from decomposition.migration import Migrator
+        from decomposition.redistribute import redistribute
+
+        comm = self.comm
+        comm.Barrier()
+        t0 = _time.perf_counter()
+        old = self.grid
+        new = ProcessGrid(comm, old.global_shape, old.periodic, old.dims, cuts)
+        owners = Migrator(new, self.scene.domain.dx).owners if self.granular is not None else None
+        state = redistribute(comm, self.state(), old, new, owners)
+        laps, exchange = self.timestep.laps, self.timestep.exchange_seconds
+        dem_timers = dict(self.granular.timers) if self.granular is not None else None
+        self.phases = self.timestep = self.fluid = self.rheology = self.fs = self.granular = None
+        self.grid, self.sub = new, Subdomain(new)
+        self._build_phases(laps)
+        self.timestep.exchange_seconds = exchange
+        if dem_timers is not None:
+            self.granular.timers.update(dem_timers)
+        self.load_state(state)
+        self.restored()
+        if self.fluid is not None:
+            self.active_cells = int(comm.allreduce(self._active_cells()))
+        self._exclude_next = True
+        self.rebalance_count += 1
+        seconds = _time.perf_counter() - t0
+        self.resplit_seconds += seconds
+        return comm.allreduce(seconds, op=_max())
 
     def check_stability(self, moments=None):
         """Stop the run (InstabilityError on every rank) on NaN or runaway speed. Collective."""
@@ -131,10 +187,9 @@ class Run:
         return self.active_cells
 
     def memory(self):
-        """[(phase name, bytes it allocated on this rank)], in phase order; an array two phases
-        share counts for the first. Local."""
-        seen = set()
-        return [(ph.name, phases.owned_bytes(ph.roots(), seen)) for ph in self.phases]
+        """[(phase name, bytes it allocated on this rank)], in phase order (phases.memory_by_phase).
+        Local."""
+        return phases.memory_by_phase(self.phases)
 
     # -- diagnostics -----------------------------------------------------------------------
     def diagnostics(self):

@@ -21,6 +21,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import numpy as np
+
 from parlbm.errors import SceneError
 
 # Target lattice velocity of the characteristic velocity when dt is chosen automatically:
@@ -350,11 +352,22 @@ def assess(params: LatticeParams, scene) -> list[Verdict]:
 # 1 rank): tests/scenes/invariance.toml 236 MB (estimate 259 MB with this), jobs/scenes/
 # dam_break.toml 309 MB (estimate 333 MB).
 BASE_BYTES = 250_000_000
-# Particle records per owned particle (ParticleStore: the record of ~1.4 kB with 24 contact
-# slots, the second contact table, the step's contact scratch, ghost copies) and per particle
-# of the whole scene on every rank (the initial placement every rank generates).
-PARTICLE_OWNED_BYTES = 4_500
-PARTICLE_GLOBAL_BYTES = 200
+# The run's phases (parlbm.phases) and the parts of the estimate each allocates.
+PHASE_PARTS = {"fluid": ("populations", "flags and boundary ids", "wall links", "fluid runs", "halo buffers"),
+               "rheology": ("rheology (tau)",),
+               "free surface": ("free surface", "free-surface halo buffers"),
+               "granular": ("particles", "flags (snapshots)")}
+
+
+def particle_row_bytes(max_contacts: int = 24) -> int:
+    """Bytes per row of the particle store (parlbm.particles.ParticleStore: the record, the
+    second contact table) and of the DEM's per-row contact scratch (force, keys, partners per
+    contact slot; contact counts and component lists)."""
+    from parlbm.particles import ParticleStore
+
+    mc = int(max_contacts)
+    record = ParticleStore(mc, 1).record_dtype.itemsize
+    return record + (4 + 8 * mc + 24 * mc) + (24 * mc + 8 * mc + 8 * mc) + 64
 
 
 @dataclass
@@ -380,6 +393,16 @@ class MemoryEstimate:
     @property
     def per_rank(self) -> int:
         return self.base + self.persistent + self.transient
+
+    @property
+    def phases(self) -> dict:
+        """{phase: bytes of its arrays} (parlbm.phases names), the phases present only."""
+        out = {}
+        for ph, names in PHASE_PARTS.items():
+            b = sum(self.parts.get(n, 0) for n in names)
+            if any(n in self.parts for n in names):
+                out[ph] = int(b)
+        return out
 
     def summary(self, top=3) -> str:
         """The largest items, e.g. "populations 30.2 GB, free surface 12.1 GB, set-up 2.1 GB"."""
@@ -408,6 +431,56 @@ def particle_count(scene) -> int:
         frac = g.psd.mass_fractions if g.psd else (1.0,)
         n += int(_counts(g, dia, frac).sum())
     return n
+
+
+def particle_rows(scene, cuts, dx) -> int:
+    """Rows of the particle store of the most loaded block after the first step: it starts at
+    its even share n / ranks + 64, grows to hold the particles it owns (each group's count
+    spread evenly over its box, explicit particles where they are) and doubles when its
+    ghosts (particles within a largest diameter (two bounding radii) beyond its faces, periodic images
+    included) first outgrow it
+    (parlbm.particles.ParticleStore.reserve). Blocks from the process grid's cuts (cells)."""
+    import itertools
+
+    from parlbm.particles import _counts
+
+    P = scene.particles
+    ranks = math.prod(len(c) - 1 for c in cuts)
+    groups, dmax = [], 0.0
+    for g in P.groups:
+        dia = g.psd.diameters if g.psd else (g.diameter,)
+        frac = g.psd.mass_fractions if g.psd else (1.0,)
+        lo, hi = np.asarray(g.region.min, float), np.asarray(g.region.max, float)
+        groups.append((int(_counts(g, dia, frac).sum()), lo, hi))
+        dmax = max(dmax, max(dia))
+    dmax = max([dmax] + [q.diameter for q in P.particles])
+    n = particle_count(scene)
+
+    def share(blo, bhi):
+        out = 0.0
+        for cnt, lo, hi in groups:
+            ext = np.maximum(hi - lo, 1e-300)
+            out += cnt * float(np.prod(np.clip((np.minimum(hi, bhi) - np.maximum(lo, blo)) / ext, 0.0, 1.0)))
+        for q in P.particles:
+            out += float(np.all((np.asarray(q.position) >= blo) & (np.asarray(q.position) < bhi)))
+        return out
+
+    best = 0
+    for idx in itertools.product(*(range(len(c) - 1) for c in cuts)):
+        blo = np.array([cuts[a][i] * dx for a, i in enumerate(idx)])
+        bhi = np.array([cuts[a][i + 1] * dx for a, i in enumerate(idx)])
+        own = share(blo, bhi)
+        ghosts = -own  # the particles in reach of the block, periodic images included
+        for shift in itertools.product(*(((-1, 0, 1) if scene.domain.periodic[a] else (0,)) for a in range(3))):
+            off = np.array(shift) * np.array(scene.domain.size, float)
+            ghosts += share(blo - dmax + off, bhi + dmax + off)
+        rows = n // ranks + 64
+        if own > rows:
+            rows = max(math.ceil(own), 2 * rows)
+        if own + ghosts > rows:
+            rows = max(math.ceil(own + ghosts), 2 * rows)
+        best = max(best, rows)
+    return best
 
 
 def memory_estimate(scene, params: LatticeParams, ranks: int = 1, dims="auto") -> MemoryEstimate:
@@ -452,17 +525,20 @@ def memory_estimate(scene, params: LatticeParams, ranks: int = 1, dims="auto") -
             parts["rheology (tau)"] = 8 * G
         # halo buffers (faces with another rank beyond): 5 populations
         # cross a face, both copies, send + receive
-        face = 0
+        face = 0  # faces with another rank beyond (a periodic wrap onto the same rank copies in place)
         for a in range(3):
-            if grid.dims[a] > 1:  # (a periodic wrap onto the same rank copies in place)
-                face += 2 * math.prod(ghosted[b] for b in range(3) if b != a)
-        halo = 2 * 2 * 5 * face * isz
+            if grid.dims[a] > 1:  # an end block of a non-periodic axis has one, a middle one two
+                sides = 2 if scene.domain.periodic[a] or grid.dims[a] > 2 else 1
+                face += sides * math.prod(ghosted[b] for b in range(3) if b != a)
+        parts["halo buffers"] = 2 * 2 * 5 * face * isz
         if scene.free_surface:
             # mass, phi, share, momentum (4), wall_dm, rho_in: float64; six int64 cell lists,
             # the run buffers (G/2 each), flag_tmp, band_mark, mark_new
             parts["free surface"] = (3 + 4 + 2) * 8 * G + 6 * 8 * G + 2 * 8 * (G // 2) + 3 * G
-            halo += 2 * face * (1 + 3 * 8 + 2 * 5 * isz + 4 * 8)
-        parts["halo buffers"] = halo
+            # send + receive per face: flag, mass, fill, shares, the shell moments (4), both
+            # population copies whole (the exchange after a restart), the tau of a rheology
+            tau = 8 if fluid.rheology != "newtonian" or fluid.les is not None else 0
+            parts["free-surface halo buffers"] = 2 * face * (1 + 3 * 8 + 4 * 8 + 2 * Q * isz + tau)
         # set-up: fill fraction, liquid depth, initial density (float64), solid mask, gas masks
         setup = (3 * 8 + 3) * G if scene.free_surface else (2 * 8 + 1 + 8) * G
         # a snapshot: density and velocity moments, the SI copies of the fields written
@@ -475,7 +551,6 @@ def memory_estimate(scene, params: LatticeParams, ranks: int = 1, dims="auto") -
         parts["flags (snapshots)"] = 4 * G
     n = particle_count(scene)
     if n:
-        owned = -(-n // ranks) + 64
-        parts["particles"] = PARTICLE_OWNED_BYTES * owned + PARTICLE_GLOBAL_BYTES * n
+        parts["particles"] = particle_row_bytes() * particle_rows(scene, grid.cuts, params.dx)
     return MemoryEstimate(ranks=int(ranks), dims=tuple(grid.dims), block=block, parts=parts,
                           transient=int(transient), transient_source=source)

@@ -78,55 +78,6 @@ def test_memory_refused_on_two_ranks_sharing_a_node():
     one_line(p, 2, "memory:", "for 2 rank(s) on this node", "1 such rank(s) would fit")
 
 
-def _arrays(obj, seen, depth=0):
-    """Bytes of the numpy arrays reachable from obj's attributes (each buffer once)."""
-    total = 0
-    if depth > 3:
-        return 0
-    items = vars(obj).values() if hasattr(obj, "__dict__") else []
-    def flat(v):
-        if isinstance(v, (list, tuple)):
-            for x in v:
-                yield from flat(x)
-        elif isinstance(v, dict):
-            for x in v.values():
-                yield from flat(x)
-        else:
-            yield v
-
-    for v in items:
-        for a in flat(v):
-            if isinstance(a, np.ndarray):
-                base = a
-                while isinstance(base.base, np.ndarray):
-                    base = base.base
-                if id(base) not in seen:
-                    seen.add(id(base))
-                    total += base.nbytes
-            elif hasattr(a, "__dict__") and type(a).__module__.startswith(("parlbm", "decomposition")) \
-                    and id(a) not in seen:
-                seen.add(id(a))
-                total += _arrays(a, seen, depth + 1)
-    return total
-
-
-@pytest.mark.parametrize("scene", ["invariance.toml", "dambreak_small.toml"])
-def test_memory_estimate_is_close_to_the_arrays_of_a_built_run(scene):
-    """The estimate of the arrays that live through a run (units.memory_estimate's parts)
-    against the numpy arrays a built Run holds: within 25% (fluid, and free surface)."""
-    from mpi4py import MPI
-
-    from parlbm.runner import make_run
-    from parlbm.scene import load_scene
-    from parlbm.units import LatticeParams, memory_estimate
-
-    sc = load_scene(os.path.join(SCENES, scene))
-    run = make_run(sc, MPI.COMM_WORLD, None, progress=False)
-    got = _arrays(run, set())
-    est = memory_estimate(sc, LatticeParams.from_scene(sc), 1).persistent
-    assert abs(est - got) / got < 0.25, (est, got)
-
-
 # --------------------------------------------------------------------------- particles
 
 GRANULAR = """
