@@ -2,6 +2,7 @@
 in the physics, nothing lost at moving bounds.
 
 Run: NUMBA_NUM_THREADS=1 MPIEXEC_TIMEOUT=300 timeout 600 mpiexec -n 2 python -m pytest --with-mpi tests/mpi/test_balance_mpi.py
+(the imbalance tests need 2 ranks, the dam break with re-splits 3; the others run on any).
 """
 import os
 
@@ -72,7 +73,8 @@ def measured_imbalance(scene, steps=400):
     return run.diagnostics()["imbalance"]
 
 
-@pytest.mark.mpi(min_size=2, max_size=2)
+@pytest.mark.mpi(min_size=2)
+@pytest.mark.skipif(WORLD.size != 2, reason="two slabs: run on 2 ranks")
 def test_imbalance_all_liquid_on_one_rank(tmp_path):
     """All the liquid on rank 0: measured 1.65-1.71 on the 2-core VM (rank 0 1.9 ms of work per
     step, rank 1 0.4 ms). Not 2 because gas cells are not free: the stability check takes
@@ -86,10 +88,171 @@ def test_imbalance_all_liquid_on_one_rank(tmp_path):
     assert 1.45 < imb < 2.0
 
 
-@pytest.mark.mpi(min_size=2, max_size=2)
+@pytest.mark.mpi(min_size=2)
+@pytest.mark.skipif(WORLD.size != 2, reason="two slabs: run on 2 ranks")
 def test_imbalance_symmetric_scene(tmp_path):
     """A layer of liquid over the whole floor: the same work on both ranks, about 1."""
     imb = measured_imbalance(scene_file(tmp_path, POOL.format(xmax=0.128, zmax=0.030, wall="")))
     if WORLD.rank == 0:
         print(f"imbalance, symmetric: {imb:.3f}")
     assert 0.95 <= imb < 1.15
+
+
+# ------------------------------------------------------------------ re-splits change nothing
+
+def gathered_state(run):
+    """The run's state registry as whole-domain arrays (fields assembled from the blocks,
+    particle columns of all ranks sorted by id), the same on every rank."""
+    out = {}
+    st = run.state()
+    for name in sorted(st):
+        kind, data = st[name]
+        if kind == "field":
+            parts = WORLD.allgather((tuple(int(s) for s in run.sub.start), np.asarray(data)))
+            shape = tuple(int(n) for n in run.grid.global_shape)
+            a = np.zeros(data.shape[:-3] + shape, data.dtype)
+            for (i, j, k), f in parts:
+                a[..., i:i + f.shape[-3], j:j + f.shape[-2], k:k + f.shape[-1]] = f
+            out[name] = a
+        elif kind == "particles":
+            parts = WORLD.allgather({c: np.asarray(v) for c, v in data.items()})
+            cols = {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
+            order = np.argsort(cols["id"], kind="stable")
+            for c, v in cols.items():
+                out[f"{name}/{c}"] = v[order]
+        else:
+            out[name] = np.asarray(data)
+    return out
+
+
+def assembled(run, block):
+    """The whole interior field from every rank's block (on every rank)."""
+    parts = WORLD.allgather((tuple(int(s) for s in run.sub.start), np.asarray(block)))
+    shape = tuple(int(n) for n in run.grid.global_shape)
+    out = np.zeros(shape + block.shape[3:], block.dtype)
+    for (i, j, k), f in parts:
+        out[i:i + f.shape[0], j:j + f.shape[1], k:k + f.shape[2]] = f
+    return out
+
+
+def assert_same_state(a, b, wet=None):
+    """Every entry to the bit; the populations only in the liquid cells `wet` (a gas cell's
+    slots hold what the neighbouring block's reconstruction left there, which nothing reads:
+    a gas cell that turns interface gets new populations)."""
+    assert sorted(a) == sorted(b)
+    for name in a:
+        if name == "fluid/boundary_inflow/id":  # the rank of each book
+            continue
+        x, y = a[name], b[name]
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        if name == "fluid/f" and wet is not None:
+            x, y = x[:, wet], y[:, wet]
+        assert np.array_equal(np.ascontiguousarray(x).view(np.uint8), np.ascontiguousarray(y).view(np.uint8)), name
+
+
+def wet_cells(run):
+    flag = assembled(run, run.fields(["flag"])["flag"])
+    return (flag == 1) | (flag == 2)
+
+
+def cycling(sets):
+    """A `propose` for Balancer: the cut sets in turn (whole cuts per axis)."""
+    state = {"i": 0}
+
+    def propose(step, bal):
+        c = sets[state["i"] % len(sets)]
+        state["i"] += 1
+        return c
+
+    return propose
+
+
+def x_cuts(run, xs):
+    g = run.grid.global_shape
+    return [(tuple(x), (0, g[1]), (0, g[2])) for x in xs]
+
+
+@pytest.mark.mpi(min_size=3)
+@pytest.mark.skipif(WORLD.size != 3, reason="cut sets for 3 ranks: run on 3 ranks")
+def test_resplits_change_nothing_in_a_dam_break():
+    """Dam break on 3 ranks, re-split every 25 steps through three cut sets (block shapes
+    whose kernels the other tests compile too): state and snapshot fields to the bit of the
+    run without re-splits."""
+    from parlbm.balancer import Balancer
+
+    sc = load_scene(os.path.join(SCENES, "dambreak_small.toml"))
+    steps = 300
+    ref = Run(sc, WORLD, None, progress=False)
+    ref.run(steps)
+    run = Run(sc, WORLD, None, progress=False)
+    sets = x_cuts(run, [(0, 12, 38, 64), (0, 26, 52, 64), (0, 22, 43, 64)])
+    bal = Balancer(run, every=25, force=True, propose=cycling(sets), log=False).attach()
+    run.run(steps)
+    assert run.rebalance_count == steps // 25  # every check moves the bounds (the last back to equal)
+    assert_same_state(gathered_state(ref), gathered_state(run), wet_cells(ref))
+    for name in ("fill", "flag", "velocity", "density", "pressure"):
+        assert np.array_equal(assembled(run, run.fields([name])[name]), assembled(ref, ref.fields([name])[name])), name
+    a, b = ref.diagnostics(), run.diagnostics()
+    for col in ("fluid_mass", "kinetic_energy", "max_velocity", "front_position_x", "boundary_mass_in"):
+        assert a[col] == b[col], col
+    assert len(bal.history) == run.rebalance_count
+
+
+@pytest.mark.mpi(min_size=2)
+def test_resplit_keeps_the_fluid_mass():
+    """A re-split to very uneven blocks and back: the liquid mass to the bit."""
+    sc = load_scene(os.path.join(SCENES, "dambreak_small.toml"))
+    run = Run(sc, WORLD, None, progress=False)
+    run.run(40)
+    m0 = run.liquid_mass()
+    n = run.grid.global_shape[0]
+    p = WORLD.size
+    first = [0] + [n - 8 * (p - r) for r in range(1, p)] + [n]  # the last blocks 8 planes wide
+    run.resplit((tuple(first), run.grid.cuts[1], run.grid.cuts[2]))
+    assert run.liquid_mass() == m0
+    assert run.grid.cuts[0] == tuple(first)
+    run.resplit(tuple(tuple(c) for c in Run(sc, WORLD, None, progress=False).grid.cuts))
+    assert run.liquid_mass() == m0
+
+
+@pytest.mark.mpi(min_size=2)
+def test_resplits_keep_every_clump_once():
+    """Tetrahedral clumps falling in a box periodic in x and y, re-split every 10 steps
+    between uneven slabs while clumps straddle the bounds (in the ghost layers): after every
+    step each id is owned by exactly one rank; the particle state is the run's without
+    re-splits to the bit."""
+    from parlbm.balancer import Balancer
+    from parlbm.simulation import Schedule
+    from test_dem_scenes import clump_bed
+
+    sc = clump_bed(grid=[WORLD.size, 1, 1])
+    steps = 120
+    ref = Run(sc, WORLD, None, progress=False)
+    ref.run(steps)
+    run = Run(sc, WORLD, None, progress=False)
+    n = run.grid.global_shape[0]
+    p = WORLD.size
+    low = [0] + [4 * r for r in range(1, p)] + [n]              # narrow low blocks
+    high = [0] + [n - 4 * (p - r) for r in range(1, p)] + [n]   # narrow high blocks
+    mid = list(run.grid.cuts[0])
+    sets = x_cuts(run, [low, high, mid])
+    bal = Balancer(run, every=10, force=True, propose=cycling(sets), log=False).attach()
+    total = run.granular.n_global
+    seen = []
+
+    def check(sim):
+        s = run.granular.store
+        ids = np.concatenate(WORLD.allgather(s.id[:s.n].copy()))
+        assert len(ids) == total and len(np.unique(ids)) == total, f"step {sim.step}"
+        # the owner holds the centre: positions inside its block
+        x = s.x[:s.n, 0] / sc.domain.dx
+        lo, hi = run.grid.extent()[0]
+        assert np.all((x >= lo - 0.1) & (x <= hi + 0.1)), f"step {sim.step}"  # (or just moved out)
+        seen.append(sim.step)
+
+    run.sim.add_callback(Schedule.every_steps(1), check)
+    run.run(steps)
+    assert len(seen) == steps and run.rebalance_count == steps // 10
+    assert len(bal.history) == run.rebalance_count
+    a, b = gathered_state(ref), gathered_state(run)
+    assert_same_state(a, b)

@@ -1,0 +1,146 @@
+"""Move a run's state from one process grid to another in memory (a load balancer's re-split).
+
+The state is a registry ``{name: (kind, data)}`` (see parlbm.checkpoint for the kinds):
+
+``"field"``
+    ``data``: ``components + (lx, ly, lz)``, this rank's interior block on the old grid. Each
+    rank sends the overlap of its old block with every new block to that block's rank (one
+    Alltoallv of bytes for all the fields); it returns its new interior block.
+``"particles"``
+    ``data``: ``{column: array}``. With a position column (``position``, shape (N, 3)) every
+    row goes to the rank that owns its position on the new grid (``owners``); without one
+    (per-rank books) every rank gets all the rows, as from a checkpoint. Rows come back
+    sorted by ``id``.
+``"global"``
+    unchanged.
+
+Both grids must have the same communicator, global shape, periodicity and dims (a
+rectilinear re-split moves only the cuts). Collective.
+"""
+from __future__ import annotations
+
+import numpy as np
+from mpi4py import MPI
+
+
+def _overlap(a, b):
+    """Intersection of two extents ((i0, i1), (j0, j1), (k0, k1)), or None."""
+    box = tuple((max(x0, y0), min(x1, y1)) for (x0, x1), (y0, y1) in zip(a, b))
+    return box if all(lo < hi for lo, hi in box) else None
+
+
+def _local(box, ext):
+    """Slices of `box` (global) inside a block of extent `ext`."""
+    return tuple(slice(lo - e0, hi - e0) for (lo, hi), (e0, _) in zip(box, ext))
+
+
+def _alltoallv(comm, parts, recv_counts):
+    """parts[r]: bytes (uint8 array) for rank r; recv_counts[r]: bytes from rank r. Returns
+    the received uint8 arrays by source rank."""
+    size = comm.Get_size()
+    scount = np.array([len(p) for p in parts], np.int64)
+    rcount = np.asarray(recv_counts, np.int64)
+    if max(scount.max(initial=0), rcount.max(initial=0)) >= 2**31:
+        raise NotImplementedError("redistribute: more than 2 GiB between two ranks in one message")
+    sdisp = np.concatenate([[0], np.cumsum(scount)[:-1]])
+    rdisp = np.concatenate([[0], np.cumsum(rcount)[:-1]])
+    sbuf = np.concatenate(parts) if scount.sum() else np.zeros(1, np.uint8)
+    rbuf = np.empty(max(int(rcount.sum()), 1), np.uint8)
+    comm.Alltoallv([sbuf, (scount.astype(np.int32), sdisp.astype(np.int32)), MPI.BYTE],
+                   [rbuf, (rcount.astype(np.int32), rdisp.astype(np.int32)), MPI.BYTE])
+    return [rbuf[int(rdisp[r]):int(rdisp[r] + rcount[r])] for r in range(size)]
+
+
+def redistribute_fields(comm, fields, old_grid, new_grid):
+    """{name: block on the old grid} -> {name: block on the new grid} (new arrays). The
+    components and dtype of a name must be the same on every rank. Collective."""
+    size, me = comm.Get_size(), comm.Get_rank()
+    names = sorted(fields)
+    old_ext = [old_grid.extent(old_grid.coords_of(r)) for r in range(size)]
+    new_ext = [new_grid.extent(new_grid.coords_of(r)) for r in range(size)]
+    meta = {n: (np.asarray(fields[n]).shape[:-3], np.asarray(fields[n]).dtype) for n in names}
+    parts = []
+    for r in range(size):
+        box = _overlap(old_ext[me], new_ext[r])
+        chunks = []
+        if box is not None:
+            sl = _local(box, old_ext[me])
+            for n in names:
+                a = np.asarray(fields[n])
+                chunks.append(np.ascontiguousarray(a[(Ellipsis,) + sl]).reshape(-1).view(np.uint8))
+        parts.append(np.concatenate(chunks) if chunks else np.zeros(0, np.uint8))
+    recv_counts, boxes = [], []
+    for r in range(size):
+        box = _overlap(old_ext[r], new_ext[me])
+        boxes.append(box)
+        cells = 0 if box is None else int(np.prod([hi - lo for lo, hi in box]))
+        recv_counts.append(sum(cells * int(np.prod(meta[n][0], dtype=np.int64)) * meta[n][1].itemsize
+                               for n in names))
+    got = _alltoallv(comm, parts, recv_counts)
+    my_shape = tuple(hi - lo for lo, hi in new_ext[me])
+    out = {n: np.empty(meta[n][0] + my_shape, meta[n][1]) for n in names}
+    for r in range(size):
+        box = boxes[r]
+        if box is None:
+            continue
+        sl = _local(box, new_ext[me])
+        bshape = tuple(hi - lo for lo, hi in box)
+        off = 0
+        for n in names:
+            comps, dt = meta[n]
+            nbytes = int(np.prod(comps + bshape, dtype=np.int64)) * dt.itemsize
+            out[n][(Ellipsis,) + sl] = got[r][off:off + nbytes].view(dt).reshape(comps + bshape)
+            off += nbytes
+    return out
+
+
+def _records(cols):
+    """{column: array} -> structured array (columns in sorted order)."""
+    names = sorted(cols)
+    n = len(cols["id"])
+    dt = np.dtype([(k, np.asarray(cols[k]).dtype, np.asarray(cols[k]).shape[1:]) for k in names])
+    rec = np.empty(n, dt)
+    for k in names:
+        rec[k] = cols[k]
+    return rec
+
+
+def redistribute_particles(comm, cols, owners=None, position="x"):
+    """One particle entry: the rows whose new owner is this rank (or all rows, without a
+    position column or `owners`), sorted by id, as {column: array}. Collective."""
+    rec = _records(cols)
+    size = comm.Get_size()
+    if owners is None or position not in cols or np.asarray(cols[position]).shape[1:] != (3,):
+        allr = np.concatenate(comm.allgather(rec))
+    else:
+        dest = np.asarray(owners(rec[position]), np.int64) if len(rec) else np.zeros(0, np.int64)
+        order = np.argsort(dest, kind="stable")
+        counts = np.bincount(dest, minlength=size).astype(np.int64)
+        rcounts = np.empty(size, np.int64)
+        comm.Alltoall([counts, MPI.INT64_T], [rcounts, MPI.INT64_T])
+        send = np.ascontiguousarray(rec[order]).view(np.uint8).reshape(-1)
+        isz = rec.dtype.itemsize
+        bounds = np.concatenate([[0], np.cumsum(counts)]) * isz
+        parts = [send[bounds[r]:bounds[r + 1]] for r in range(size)]
+        got = _alltoallv(comm, parts, rcounts * isz)
+        allr = np.concatenate([g.view(rec.dtype) for g in got]) if len(got) else rec[:0]
+    allr = allr[np.argsort(allr["id"], kind="stable")]
+    return {k: allr[k].copy() for k in rec.dtype.names}
+
+
+def redistribute(comm, state, old_grid, new_grid, owners=None, position="x"):
+    """The registry `state` of this rank on `old_grid` -> this rank's registry on
+    `new_grid` (see the module docstring). `owners(positions (N, 3)) -> ranks` on the new
+    grid routes particle rows. Collective."""
+    fields = {n: d for n, (k, d) in state.items() if k == "field"}
+    moved = redistribute_fields(comm, fields, old_grid, new_grid) if fields else {}
+    out = {}
+    for name in sorted(state):  # every rank has the same names (the same phases)
+        kind, data = state[name]
+        if kind == "field":
+            out[name] = (kind, moved[name])
+        elif kind == "particles":
+            out[name] = (kind, redistribute_particles(comm, data, owners, position))
+        else:
+            out[name] = (kind, np.array(data, copy=True))
+    return out

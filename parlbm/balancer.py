@@ -1,0 +1,179 @@
+"""Dynamic load balancing of a Run: every `parallel.balance.every` steps the ranks' measured
+work (waiting in halo exchanges left out) is compared; when max/mean exceeds
+`parallel.balance.threshold`, the block extents are re-split along each axis of the process
+grid to equalise the cost predicted by decomposition.balance.CostModel, and the run moves
+onto the new blocks in memory (Run.resplit).
+
+Cost model: seconds per step of each cell kind (the flags gas, fluid, interface, solid,
+particle) and per particle, fitted from the measured work of the ranks over the last
+intervals. The fallback weights before the first measurement (FALLBACK, measured on the
+2-core VM, 1 thread: a static pool of 64 x 16 x 60 cells, 2 ranks): fluid 15 ns per cell
+and step (stream-collide), interface 100 ns (exchange, reconstruction, conversions), gas
+2 ns (flag scans, stability-check moments), solid 3 ns (wall slots), a particle cell 20 ns
+(until the coupling measures it), a particle 1 us per DEM step; fixed 0.3 ms per step.
+
+Collective: maybe_rebalance must be called on every rank at the same step (a Simulation
+callback on a step schedule).
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+
+import numpy as np
+
+from decomposition import balance as B
+from parlbm import flags
+
+KINDS = ("gas", "fluid", "interface", "solid", "particle_cell", "particle")
+FALLBACK = (2e-9, 15e-9, 100e-9, 3e-9, 20e-9, 1e-6)  # seconds per cell (particle) and step
+FALLBACK_OVERHEAD = 3e-4                              # seconds per step and rank
+MIN_FLUID_WIDTH = 4  # planes: the ghost layer and the free surface's band stay inside a block
+MIN_GAIN = 0.97      # re-split only if the predicted imbalance drops below this times the current
+
+
+class Balancer:
+    """Watches `run` and re-splits it in place (Run.resplit).
+
+    `every`, `threshold`: default from `run.scene.parallel.balance`. `force`: re-split at
+    every check whatever the imbalance (tests). `propose(step, balancer)`: returns the cuts
+    to use instead of the model's (tests; None: the model's). `log`: print the re-split lines
+    (rank 0). The re-splits are kept in `history` (step, old and new cuts, measured and
+    predicted imbalance, seconds), and in run.json as `rebalance` when the run has output.
+    """
+
+    def __init__(self, run, every=None, threshold=None, force=False, propose=None, log=True):
+        b = run.scene.parallel.balance
+        self.run = run
+        self.every = int(every if every is not None else (b.every if b else 200))
+        self.threshold = float(threshold if threshold is not None else (b.threshold if b else 1.15))
+        self.force, self.propose, self.verbose = force, propose, log and run.comm.Get_rank() == 0
+        self.model = B.CostModel(KINDS, FALLBACK, FALLBACK_OVERHEAD)
+        self.history = []
+        self.seconds = 0.0  # re-split wall seconds (max over ranks), all re-splits
+        self.checks = 0
+        self.measured = []  # (steps, measured imbalance) of every interval, for the time average
+        self._mark()
+
+    def attach(self):
+        """Check on the run's clock every `every` steps."""
+        from parlbm.simulation import Schedule
+
+        self.run.sim.add_callback(Schedule.every_steps(self.every), lambda sim: self.maybe_rebalance(sim.step))
+        return self
+
+    # -- measurement ---------------------------------------------------------------------
+    def _codes(self):
+        """Kind code of each interior cell of this block (None without a fluid)."""
+        fl = self.run.fluid
+        if fl is None:
+            return None
+        f = fl.flag[1:-1, 1:-1, 1:-1]
+        return np.where(f > flags.PARTICLE, flags.INTERFACE, f)  # transient conversion states
+
+    def _positions(self):
+        g = self.run.granular
+        return g.store.x[:g.store.n] if g is not None else np.zeros((0, 3))
+
+    def _counts(self):
+        """This rank's cells of each kind and particles."""
+        codes = self._codes()
+        c = np.zeros(len(KINDS))
+        if codes is not None:
+            c[:5] = np.bincount(codes.ravel(), minlength=5)[:5]
+        c[5] = len(self._positions())
+        return c
+
+    def _mark(self):
+        run = self.run
+        self._last = (run.sim.step, run.excluded_steps, run.compute_seconds, self._counts())
+
+    def plane_costs(self, axis):
+        """Predicted seconds per step of every plane of cells along `axis` (whole domain).
+        Collective."""
+        run = self.run
+        n = run.grid.global_shape[axis]
+        codes = self._codes()
+        local = np.zeros((n, len(KINDS)), np.int64)
+        if codes is not None:
+            local[:, :5] = B.plane_counts(codes, 5, axis, int(run.sub.start[axis]), n)
+        local[:, 5] = B.item_plane_counts(self._positions(), 0.0, run.scene.domain.dx, axis, n)
+        return self.model.costs(B.global_plane_counts(run.comm, local))
+
+    def min_width(self):
+        """Planes every block keeps: the fluid's ghost layer and free-surface band, and the
+        particles' ghost range (two bounding radii of the largest)."""
+        run = self.run
+        w = MIN_FLUID_WIDTH if run.fluid is not None else 1
+        if run.granular is not None:
+            w = max(w, math.ceil(run.granular.width / run.scene.domain.dx - 1e-9))
+        return w
+
+    # -- the check ---------------------------------------------------------------------------
+    def maybe_rebalance(self, step):
+        """Measure the last interval, fit the model, and re-split when the measured
+        imbalance exceeds the threshold (or `force`) and the new cuts predict a gain.
+        Returns the history entry of a re-split, or None. Collective."""
+        run, comm = self.run, self.run.comm
+        step0, excl0, comp0, counts0 = self._last
+        steps = (step - step0) - (run.excluded_steps - excl0)
+        seconds = run.compute_seconds - comp0
+        counts = 0.5 * (counts0 + self._counts())
+        gathered = comm.allgather((counts, seconds))
+        C = np.array([g[0] for g in gathered])
+        S = np.array([g[1] for g in gathered])
+        self.checks += 1
+        measured = B.imbalance(S)
+        if steps > 0:
+            self.model.observe(C, steps, S)
+            self.measured.append((steps, measured))
+        self.model.fit()
+        self._mark()
+        if not (self.force or measured > self.threshold):
+            return None
+        old = run.grid.cuts
+        new, pred_old, pred_new = list(old), 1.0, 1.0
+        for a in range(3):
+            p = run.grid.dims[a]
+            if p == 1:
+                continue
+            costs = self.plane_costs(a)
+            cut = B.new_cuts(costs, p, min(self.min_width(), run.grid.global_shape[a] // p))
+            new[a] = cut
+            over = self.model.overhead
+            pred_old = max(pred_old, B.imbalance(B.block_costs(costs, old[a]) + over))
+            pred_new = max(pred_new, B.imbalance(B.block_costs(costs, cut) + over))
+        if self.propose is not None:
+            got = self.propose(step, self)
+            new = list(got) if got is not None else new
+        new = tuple(tuple(int(v) for v in c) for c in new)
+        if new == tuple(old) or not (self.force or pred_new < MIN_GAIN * pred_old):
+            return None
+        secs = run.resplit(new)
+        self.seconds += secs
+        self._mark()
+        entry = {"step": int(step), "time": run.sim.time, "old_cuts": [list(c) for c in old],
+                 "new_cuts": [list(c) for c in new], "measured_imbalance": measured,
+                 "predicted_imbalance_before": pred_old, "predicted_imbalance_after": pred_new,
+                 "seconds": secs, "model": self.model.describe()}
+        self.history.append(entry)
+        if self.verbose:
+            axes = [a for a in range(3) if run.grid.dims[a] > 1]
+            bounds = "; ".join(f"{'xyz'[a]} {list(old[a])} -> {list(new[a])}" for a in axes)
+            print(f"re-split at step {step}: {bounds}; imbalance measured {measured:.3f}, predicted "
+                  f"{pred_old:.3f} -> {pred_new:.3f}; {secs:.2f} s; cost model {self.model.describe()}",
+                  flush=True)
+        info = getattr(run, "_run_info", None)
+        if info is not None and run.out_dir is not None:
+            from parlbm import output
+
+            info.setdefault("rebalance", []).append(entry)
+            output.write_run_json(comm, run.out_dir, info)
+        return entry
+
+    def mean_imbalance(self):
+        """Time-averaged measured imbalance over the checked intervals (weighted by steps)."""
+        if not self.measured:
+            return None
+        w = np.array([s for s, _ in self.measured], float)
+        return float((w * np.array([m for _, m in self.measured])).sum() / w.sum())
