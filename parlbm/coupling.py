@@ -39,6 +39,10 @@ REFILL = {"equilibrium": kc.REFILL_EQUILIBRIUM, "neq": kc.REFILL_NEQ}
 # 1/h singularity (the DEM contact takes over at h = 0).
 LUB_H_C = 2.0 / 3.0
 LUB_H_MIN = 0.01
+# The correction is held over a time step: its coefficient is capped at LUB_CAP times the
+# reduced mass per step (kernels.coupling.lubrication_pairs), where an explicit damper is still
+# stable without overshoot.
+LUB_CAP = 0.5
 
 
 class Coupling:
@@ -117,6 +121,9 @@ class Coupling:
         self.torque = np.zeros((n, 3))
         self.imp_force = np.zeros((n, 3))
         self.imp_torque = np.zeros((n, 3))
+        # the same in fixed point (kernels.coupling._acc_add): rank-invariant sums
+        self.acc_link = np.zeros((n, 12), dtype=np.int64)
+        self.acc_imp = np.zeros((n, 12), dtype=np.int64)
 
     def components(self, positions, orientations, shape_ids, radii):
         """World centres (m, 3), radii (m,) and parent index (m,) of the particles' component
@@ -228,9 +235,10 @@ class Coupling:
         # covered cells: mass to the book, momentum to the particles
         self.imp_force[:] = 0.0
         self.imp_torque[:] = 0.0
+        self.acc_imp[:] = 0
         self.cov_mass = self._grow(self.cov_mass, n_cov)
         kc.covered_transfer(fl.F, base, self.G, self.dims, self.lo, self.period, self._cov, self._cov_p, n_cov,
-                            self.px, self.cov_mass, self.imp_force, self.imp_torque)
+                            self.px, self.cov_mass, self.imp_force, self.imp_torque, self.acc_imp)
         # uncovered cells: neighbour densities, their ghosts, refill
         kc.neighbour_density(fl.F, base, self.G, self.dims, self._unc, n_unc, self.flag_flat, self.stamp,
                              self.epoch, self.rho_flat)
@@ -238,7 +246,7 @@ class Coupling:
         self.unc_mass = self._grow(self.unc_mass, n_unc)
         kc.refill(fl.F, base, self.G, self.dims, self.lo, self.period, self._unc, self._unc_p, n_unc,
                   self.flag_flat, self.stamp, self.epoch, self.rho_flat, self.px, self.pv, self.pw,
-                  self.refill_mode, self.unc_mass, self.imp_force, self.imp_torque)
+                  self.refill_mode, self.unc_mass, self.imp_force, self.imp_torque, self.acc_imp)
         self.book_covered += float(np.sum(self.cov_mass[:n_cov]))
         self.book_uncovered += float(np.sum(self.unc_mass[:n_unc]))
         # links
@@ -268,7 +276,7 @@ class Coupling:
         torque in the same pass (kernels.coupling.fill_and_force). Books the links' mass. Local."""
         fl = self.fluid
         dm, hi, lo = kc.fill_and_force(fl.F, fl.parity * Q * self.G, self.G, self.dims, *self._link_args(),
-                                       self.rho_wall, self.galilean, self.force, self.torque)
+                                       self.rho_wall, self.galilean, self.force, self.torque, self.acc_link)
         self.book_links += dm
         self.book_links_fixed += (int(hi) << 26) + int(lo)
 
@@ -282,6 +290,22 @@ class Coupling:
             return self.force + self.imp_force, self.torque + self.imp_torque
         return self.force.copy(), self.torque.copy()
 
+    def forces_fixed(self):
+        """The terms of forces() in fixed point: (n, 12) int64, columns 0-5 the high parts and
+        6-11 the low parts of force (x, y, z) and torque (x, y, z), so that the value is
+        hi 2^(26 - FORCE_EXP) + lo 2^-FORCE_EXP (fixed_value). Sums of these over ranks are exact
+        (Migrator.return_sums with them as integer-valued floats): the same bits on any
+        decomposition. Local."""
+        return self.acc_link + self.acc_imp if self.impulse else self.acc_link.copy()
+
+    @staticmethod
+    def fixed_value(acc):
+        """(force, torque), (n, 3) each, of fixed-point sums acc (n, 12) (forces_fixed)."""
+        acc = np.asarray(acc)
+        v = np.ldexp(acc[:, :6].astype(np.float64), 26 - kc.FORCE_EXP) + np.ldexp(acc[:, 6:].astype(np.float64),
+                                                                                   -kc.FORCE_EXP)
+        return v[:, :3], v[:, 3:]
+
     def link_forces(self):
         """The links' force and torque recomputed from copy `parity` (kernels.link_forces), e.g.
         after the fluid changed the slots' sources. Local."""
@@ -291,24 +315,27 @@ class Coupling:
         return f, t
 
     # -- lubrication ---------------------------------------------------------------------
-    def lubrication(self, mu, walls=None, h_c=LUB_H_C, h_min=LUB_H_MIN):
+    def lubrication(self, mu, walls=None, h_c=LUB_H_C, h_min=LUB_H_MIN, mass=None, cap=LUB_CAP):
         """Normal lubrication corrections (kernels.coupling.lubrication_pairs / _walls) for the
         particles of the last map, (force, torque) (n, 3): between component spheres of
         different particles and, with `walls` = (normals (k, 3) into the fluid, offsets (k,)),
         between components and the planes n . x = d. `mu` the lattice dynamic viscosity
         (rho nu); thresholds in cells. Pairs are counted once per rank that holds both
-        particles: the caller keeps the owner's share. Local."""
+        particles: the caller keeps the owner's share. `mass` (n,): the particles' masses
+        (lattice units) for the cap (kernels.coupling.lubrication_pairs); None: no cap. Local."""
         centres, rad, parent = self.comp
+        pm = np.ones(self.np) if mass is None else np.ascontiguousarray(mass, dtype=np.float64)
+        cap = 0.0 if mass is None else float(cap)
         vel = self.pv[parent] + np.cross(self.pw[parent], self._nearest(centres - self.px[parent]))
         force = np.zeros((self.np, 3))
         torque = np.zeros((self.np, 3))
         kc.lubrication_pairs(centres, rad, parent, np.ascontiguousarray(vel), self.px, self.period, float(mu),
-                             float(h_c), float(h_min), force, torque)
+                             float(h_c), float(h_min), force, torque, pm, cap)
         if walls is not None:
             wn = np.ascontiguousarray(walls[0], dtype=np.float64).reshape(-1, 3)
             wd = np.ascontiguousarray(walls[1], dtype=np.float64).reshape(-1)
             kc.lubrication_walls(centres, rad, parent, np.ascontiguousarray(vel), self.px, self.period, wn, wd,
-                                 float(mu), float(h_c), float(h_min), force, torque)
+                                 float(mu), float(h_c), float(h_min), force, torque, pm, cap)
         return force, torque
 
     def _nearest(self, d):

@@ -331,7 +331,7 @@ class Granular:
         return {"id": s.id[:n].copy(), "position": s.x[:n].copy(), "velocity": s.v[:n].copy(),
                 "angular_velocity": s.w[:n].copy(), "orientation": s.q[:n].copy(),
                 "radius": s.radius[:n].copy(), "mass": s.m[:n].copy(), "hydro_force": s.hf[:n].copy(),
-                "contact_force": s.f[:n].copy()}
+                "hydro_torque": s.ht[:n].copy(), "contact_force": s.f[:n].copy()}
 
     def snapshot_components(self):
         """Components of the owned particles: position (k, 3), radius (k,), parent id (k,). Local."""

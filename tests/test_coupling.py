@@ -301,7 +301,8 @@ def test_lubrication_pair_and_wall():
     x = np.array([[10.0, 10.0, 10.0], [10.0 + r1 + r2 + h, 10.0, 10.0]])
     v = np.array([[0.01, 0.0, 0.0], [-0.005, 0.002, 0.0]])
     force, torque = np.zeros((2, 3)), np.zeros((2, 3))
-    kc.lubrication_pairs(x, np.array([r1, r2]), np.array([0, 1]), v, x, np.zeros(3), mu, LUB_H_C, 0.01, force, torque)
+    kc.lubrication_pairs(x, np.array([r1, r2]), np.array([0, 1]), v, x, np.zeros(3), mu, LUB_H_C, 0.01, force, torque,
+                         np.ones(2), 0.0)
     rr = r1 * r2 / (r1 + r2)
     expect = -6 * math.pi * mu * rr ** 2 * (1 / h - 1 / LUB_H_C) * 0.015
     assert np.allclose(force[0], [expect, 0, 0], rtol=1e-12, atol=0) and np.allclose(force[1], -force[0])
@@ -311,13 +312,14 @@ def test_lubrication_pair_and_wall():
     far[1, 0] += LUB_H_C
     f2 = np.zeros((2, 3))
     kc.lubrication_pairs(far, np.array([r1, r2]), np.array([0, 1]), v, far, np.zeros(3), mu, LUB_H_C, 0.01, f2,
-                         np.zeros((2, 3)))
+                         np.zeros((2, 3)), np.ones(2), 0.0)
     assert not f2.any()
     # wall z = 2 below a sphere at gap 0.1 moving down
     xs = np.array([[5.0, 5.0, 2.0 + r1 + 0.1]])
     fw, tw = np.zeros((1, 3)), np.zeros((1, 3))
     kc.lubrication_walls(xs, np.array([r1]), np.array([0]), np.array([[0.0, 0.0, -0.01]]), xs, np.zeros(3),
-                         np.array([[0.0, 0.0, 1.0]]), np.array([2.0]), mu, LUB_H_C, 0.01, fw, tw)
+                         np.array([[0.0, 0.0, 1.0]]), np.array([2.0]), mu, LUB_H_C, 0.01, fw, tw,
+                         np.ones(1), 0.0)
     assert np.isclose(fw[0, 2], 6 * math.pi * mu * r1 ** 2 * (1 / 0.1 - 1 / LUB_H_C) * 0.01, rtol=1e-12)
     assert fw[0, 0] == 0 and fw[0, 1] == 0
 

@@ -251,7 +251,7 @@ def link_forces(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_
 
 
 @numba.njit(inline="always")
-def _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque):
+def _link_force(q, fin, fout, ux, uy, uz, galilean):
     qb = _OPP[q]
     s = fin + fout
     fx = s * _C[qb, 0]
@@ -262,6 +262,12 @@ def _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque):
         fx -= d * ux
         fy -= d * uy
         fz -= d * uz
+    return fx, fy, fz
+
+
+@numba.njit(inline="always")
+def _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque):
+    fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean)
     force[p, 0] += fx
     force[p, 1] += fy
     force[p, 2] += fz
@@ -270,25 +276,53 @@ def _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque):
     torque[p, 2] += rx * fy - ry * fx
 
 
+FORCE_EXP = 50  # per-particle sums in fixed point: each term rounded to a multiple of 2^-50 (lattice units)
+
+
+@numba.njit(inline="always")
+def _acc_add(acc, p, k, v):
+    """Add v to the fixed-point sum k (0-2 force, 3-5 torque) of particle p: acc[p, k] takes
+    the high part (units of 2^(26 - FORCE_EXP)) and acc[p, 6 + k] the low part (units of
+    2^-FORCE_EXP, 0 <= low < 2^26) of v rounded to 2^-FORCE_EXP. Integer sums are exact in any
+    order: a particle's sum over the links of all ranks does not depend on the decomposition
+    (Coupling.forces_fixed, Migrator.return_sums)."""
+    iv = np.int64(np.rint(v * 1125899906842624.0))  # 2^FORCE_EXP
+    h = iv >> 26
+    acc[p, k] += h
+    acc[p, 6 + k] += iv - (h << 26)
+
+
+@numba.njit(inline="always")
+def _acc_force(acc, p, fx, fy, fz, rx, ry, rz):
+    _acc_add(acc, p, 0, fx)
+    _acc_add(acc, p, 1, fy)
+    _acc_add(acc, p, 2, fz)
+    _acc_add(acc, p, 3, ry * fz - rz * fy)
+    _acc_add(acc, p, 4, rz * fx - rx * fz)
+    _acc_add(acc, p, 5, rx * fy - ry * fx)
+
+
 PREFETCH = 16
 MASS_EXP = 50  # the links' mass is also summed in fixed point, multiples of 2^-50 (as kernels.boundary.INFLOW_EXP)
 
 
 @numba.njit(cache=True)
 def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, rho_w, galilean,
-                   force, torque):
+                   force, torque, acc):
     """fill_moving_links and link_forces in one pass over the links (the same values and
     order; one visit of each link's two populations instead of two). Returns (dm, hi, lo):
     the mass the next streaming moves from the particles into the fluid through the links,
     the sum over links of (slot value - f*_qb(x)) in link order, and the same as a fixed-point
     integer hi 2^26 + lo in units of 2^-MASS_EXP (each link's term rounded: integer sums are
     exact in any order, so a sum over ranks does not depend on the decomposition). The two
-    cache lines of the link PREFETCH ahead are asked for (kernels.prefetch)."""
+    cache lines of the link PREFETCH ahead are asked for (kernels.prefetch). acc (n, 12)
+    int64, zeroed first: each link's force and torque also in fixed point (_acc_add)."""
     nx, ny = shape[0], shape[1]
     sy = nx
     sz = nx * ny
     force[:] = 0.0
     torque[:] = 0.0
+    acc[:] = 0
     dm = 0.0
     hi = np.int64(0)
     lo = np.int64(0)
@@ -312,17 +346,25 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         h = v >> 26
         hi += h
         lo += v - (h << 26)
-        _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque)
+        fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean)
+        force[p, 0] += fx
+        force[p, 1] += fy
+        force[p, 2] += fz
+        torque[p, 0] += ry * fz - rz * fy
+        torque[p, 1] += rz * fx - rx * fz
+        torque[p, 2] += rx * fy - ry * fx
+        _acc_force(acc, p, fx, fy, fz, rx, ry, rz)
     return dm, hi, lo
 
 
 @numba.njit(cache=True)
-def covered_transfer(F, base, G, shape, lo, period, cells, cell_p, n, px, mass, impulse, impulse_torque):
+def covered_transfer(F, base, G, shape, lo, period, cells, cell_p, n, px, mass, impulse, impulse_torque, acc):
     """Cells just covered by a particle give it their fluid: mass[t] = sum_q f*_q of cell
     cells[t] (the fluid mass it leaves, for the mass book), and its momentum sum_q f*_q c_q is
     added to impulse[cell_p[t]] (and (x - X) x that to impulse_torque). Interior cells only
     (a ghost cell is its owner's: mass 0, no momentum). Reads F copy `base` before the slots
-    of the new links are filled. impulse and impulse_torque are not zeroed here."""
+    of the new links are filled. impulse and impulse_torque are not zeroed here; nor is acc
+    (n, 12), which gets the same terms in fixed point (_acc_add)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     for t in range(n):
         x = cells[t]
@@ -351,6 +393,7 @@ def covered_transfer(F, base, G, shape, lo, period, cells, cell_p, n, px, mass, 
         impulse_torque[p, 0] += ry * jz - rz * jy
         impulse_torque[p, 1] += rz * jx - rx * jz
         impulse_torque[p, 2] += rx * jy - ry * jx
+        _acc_force(acc, p, jx, jy, jz, rx, ry, rz)
 
 
 @numba.njit(inline="always")
@@ -393,7 +436,7 @@ REFILL_NEQ = 1
 
 @numba.njit(cache=True)
 def refill(F, base, G, shape, lo, period, cells, cell_p, n, flag, stamp, epoch, rho_field, px, pv, pw, mode,
-           mass, impulse, impulse_torque):
+           mass, impulse, impulse_torque, acc):
     """Populations of the cells a particle just uncovered (interior ones; a ghost gets its
     owner's values from the next halo exchange), in copy `base`:
 
@@ -410,7 +453,8 @@ def refill(F, base, G, shape, lo, period, cells, cell_p, n, flag, stamp, epoch, 
     mass[t] = sum_q f_q (the fluid mass the cell brings, for the mass book; 0 for a ghost).
     cell_p[t] < 0 (the particle that left the cell is no longer listed): u_b = 0, no impulse.
     The momentum sum_q f_q c_q is taken from impulse[cell_p[t]] (and its moment from
-    impulse_torque). Reads flag, stamp (uncovered cells: -epoch), rho_field (exchanged)."""
+    impulse_torque; and in fixed point from acc, see _acc_add). Reads flag, stamp (uncovered
+    cells: -epoch), rho_field (exchanged)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     sy = nx
     sz = nx * ny
@@ -489,10 +533,11 @@ def refill(F, base, G, shape, lo, period, cells, cell_p, n, flag, stamp, epoch, 
         impulse_torque[p, 0] -= ry * mz - rz * my
         impulse_torque[p, 1] -= rz * mx - rx * mz
         impulse_torque[p, 2] -= rx * my - ry * mx
+        _acc_force(acc, p, -mx, -my, -mz, rx, ry, rz)
 
 
 @numba.njit(cache=True)
-def lubrication_pairs(cx, cr, cpar, cv, px, period, mu, h_c, h_min, force, torque):
+def lubrication_pairs(cx, cr, cpar, cv, px, period, mu, h_c, h_min, force, torque, pm, cap):
     """Normal lubrication correction between component spheres a, b of different particles
     whose gap h = |x_b - x_a| - r_a - r_b is below h_c (Nguyen & Ladd 2002; REFERENCES.md):
 
@@ -503,7 +548,13 @@ def lubrication_pairs(cx, cr, cpar, cv, px, period, mu, h_c, h_min, force, torqu
     singularity; contacts, h < 0, take h_min too). The lattice resolves the lubrication
     force down to gaps of about one cell; the correction adds the part it misses below h_c.
     Accumulated (not zeroed) into force/torque of the parents cpar (torque about the parent
-    centre px). All pairs: O(m^2), for the few components of one block's neighbourhood."""
+    centre px). All pairs: O(m^2), for the few components of one block's neighbourhood.
+
+    cap > 0: the coefficient (the force per unit approach speed) is at most cap m*, m* =
+    pm_a pm_b / (pm_a + pm_b) the reduced mass of the parents (pm: the particles' masses,
+    lattice units). The force is held over a time step: as an explicit damper it overshoots
+    beyond 1 m* per step and is unstable beyond 2 (touching grains, at h_min, would have
+    thousands)."""
     m = cx.shape[0]
     for a in range(m):
         for b in range(a + 1, m):
@@ -524,7 +575,10 @@ def lubrication_pairs(cx, cr, cpar, cv, px, period, mu, h_c, h_min, force, torqu
             nz = dz / dist
             vn = (cv[a, 0] - cv[b, 0]) * nx + (cv[a, 1] - cv[b, 1]) * ny + (cv[a, 2] - cv[b, 2]) * nz
             rr = cr[a] * cr[b] / (cr[a] + cr[b])
-            s = -6.0 * math.pi * mu * rr * rr * (1.0 / he - 1.0 / h_c) * vn
+            coef = 6.0 * math.pi * mu * rr * rr * (1.0 / he - 1.0 / h_c)
+            if cap > 0.0:
+                coef = min(coef, cap * pm[pa] * pm[pb] / (pm[pa] + pm[pb]))
+            s = -coef * vn
             fx = s * nx
             fy = s * ny
             fz = s * nz
@@ -546,14 +600,15 @@ def _add_force(p, fx, fy, fz, at, px, period, force, torque):
 
 
 @numba.njit(cache=True)
-def lubrication_walls(cx, cr, cpar, cv, px, period, wall_n, wall_d, mu, h_c, h_min, force, torque):
+def lubrication_walls(cx, cr, cpar, cv, px, period, wall_n, wall_d, mu, h_c, h_min, force, torque, pm, cap):
     """Normal lubrication correction between component spheres and plane walls n . x = d
     (wall_n (k, 3) unit normals pointing into the fluid, wall_d (k,)): gap h = n . x_a - d - r_a,
     and for h < h_c
 
         F_a = -6 pi mu r_a^2 (1/h' - 1/h_c) (v_a . n) n,   h' = max(h, h_min)
 
-    (the pair formula with r_b -> infinity). Accumulated into force/torque of the parents."""
+    (the pair formula with r_b -> infinity). Accumulated into force/torque of the parents.
+    cap > 0: the coefficient is at most cap pm (see lubrication_pairs)."""
     for a in range(cx.shape[0]):
         for w in range(wall_n.shape[0]):
             nx = wall_n[w, 0]
@@ -564,5 +619,8 @@ def lubrication_walls(cx, cr, cpar, cv, px, period, wall_n, wall_d, mu, h_c, h_m
                 continue
             he = max(h, h_min)
             vn = cv[a, 0] * nx + cv[a, 1] * ny + cv[a, 2] * nz
-            s = -6.0 * math.pi * mu * cr[a] * cr[a] * (1.0 / he - 1.0 / h_c) * vn
+            coef = 6.0 * math.pi * mu * cr[a] * cr[a] * (1.0 / he - 1.0 / h_c)
+            if cap > 0.0:
+                coef = min(coef, cap * pm[cpar[a]])
+            s = -coef * vn
             _add_force(cpar[a], s * nx, s * ny, s * nz, cx[a], px, period, force, torque)
