@@ -140,18 +140,70 @@ def time_case(case: str, n: int, precision: str, steps: int, comm=None) -> dict:
         run.run(200 if case.startswith("dambreak") else 3)  # dam break: let the surge develop first
         comm.Barrier()
         active0 = comm.allreduce(run._active_cells())
-        t = time.perf_counter()
-        run.run(steps)
-        comm.Barrier()
-        el = time.perf_counter() - t
+        # the full step through the solver, and in between (the same minute, the same arrays)
+        # the bare stream-collide kernel on the same runs of cells: halves of each, interleaved
+        el = bare = 0.0
+        for part in (steps // 2, steps - steps // 2):
+            t = time.perf_counter()
+            run.run(part)
+            comm.Barrier()
+            el += time.perf_counter() - t
+            bare += _bare_kernel_seconds(run, part, comm)
         run.active_cells = (active0 + comm.allreduce(run._active_cells())) / 2
-    G = int(np.prod(run.fluid.shape))
-    return {"case": case, "n": n, "precision": precision, "ranks": comm.Get_size(),
-            "threads": numba.get_num_threads(), "steps": steps, "seconds": el,
-            "seconds_per_step": el / steps, "active_cells": run.active_cells,
-            "mlups": run.active_cells * steps / el / 1e6,
-            "bytes_per_cell": (2 * Q * run.fluid.dtype.itemsize * G + run.fluid.flag.nbytes
-                               + run.fluid.bid.nbytes) / max(run.sub.shape.prod(), 1)}
+    cells = max(int(run.sub.shape.prod()), 1)
+    res = {"case": case, "n": n, "precision": precision, "ranks": comm.Get_size(),
+           "threads": numba.get_num_threads(), "steps": steps, "seconds": el,
+           "seconds_per_step": el / steps, "active_cells": run.active_cells,
+           "mlups": run.active_cells * steps / el / 1e6,
+           # every array of the run (Run.memory), per interior cell of this rank's block
+           "bytes_per_cell": comm.allreduce(sum(b for _, b in run.memory())) / comm.allreduce(cells)}
+    if case != "dambreak3d_run":
+        res["bare_kernel_seconds_per_step"] = bare / steps
+        res["full_step_vs_bare_kernel"] = bare / el  # > 1 would mean the full step is faster
+    return res
+
+
+def _bare_kernel_seconds(run, steps, comm) -> float:
+    """Wall seconds of `steps` bare stream-collide kernel calls on the run's fluid runs (no
+    halo exchange, walls, free surface or output), leaving the run's state as it was: the
+    kernel writes the other population copy only, which the next step overwrites."""
+    fl = run.fluid
+    comm.Barrier()
+    t = time.perf_counter()
+    for _ in range(steps):
+        fl.relax.collide(fl.parity, fl.F, fl.run_start, fl.run_len, fl.run_chunk, fl.g)
+    comm.Barrier()
+    return time.perf_counter() - t
+
+
+def memory_table(n: int) -> list[dict]:
+    """Bytes per interior cell of each phase, for each feature set (fluid; + free surface;
+    + rheology; + particles) on one rank, and per particle of the granular phase: every
+    array each phase allocates (Run.memory). Collective."""
+    from mpi4py import MPI
+
+    from parlbm.runner import Run
+    from parlbm.scene import load_scene, scene_from_dict
+
+    jobs = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "jobs", "scenes")
+    sets = [("fluid", lambda: scene_from_dict(scene_dict("periodic", n, "float64"))),
+            ("fluid + free surface", lambda: _dambreak3d_scene(n, "float64")),
+            ("fluid + rheology + free surface", lambda: load_scene(os.path.join(jobs, "slump.toml"))),
+            ("particles (dry granular)", lambda: load_scene(os.path.join(jobs, "granular_settling.toml")))]
+    rows = []
+    for name, make in sets:
+        run = Run(make(), MPI.COMM_SELF, None, progress=False)
+        if run.granular is not None:
+            run.run(2)  # the particle store grows at its first ghosts
+        cells = int(run.sub.shape.prod())
+        mem = dict(run.memory())
+        row = {"features": name, "cells": cells, "bytes_per_cell": {k: v / cells for k, v in mem.items()
+                                                                     if k != "granular"}}
+        if "granular" in mem:
+            row["particles"] = run.particle_count
+            row["bytes_per_particle"] = mem["granular"] / max(run.particle_count, 1)
+        rows.append(row)
+    return rows
 
 
 def _worker(args) -> int:
@@ -219,8 +271,14 @@ def main_bench(args) -> int:
                 ("walled", "float64", 1, cores, n), ("periodic", "float64", 2, 1, n),
                 ("solid90", "float64", 1, cores, n), ("tank3d", "float64", 1, cores, n),
                 ("dambreak3d", "float64", 1, cores, n)]  # (the 2-D dam break's set-up alone takes ~12 s)
+    res["memory"] = memory_table(n)
+    print("  memory per cell (bytes, every array of each phase):")
+    for row in res["memory"]:
+        cells = ", ".join(f"{k} {v:.0f}" for k, v in row["bytes_per_cell"].items())
+        extra = f"; {row['bytes_per_particle']:.0f} per particle" if "bytes_per_particle" in row else ""
+        print(f"    {row['features']:32s} {cells or '-'}{extra}")
     print(f"  {'case':14s} {'size':>4s} {'prec':7s} {'ranks':>5s} {'thr':>3s} {'MLUPS':>7s} {'roofline':>8s} "
-          f"{'ms/step':>8s} {'B/cell':>7s}")
+          f"{'ms/step':>8s} {'B/cell':>7s} {'vs bare':>7s}")
     for case, prec, ranks, th, size in plan:
         if only and case not in only:
             continue
@@ -235,7 +293,8 @@ def main_bench(args) -> int:
         r["roofline_fraction"] = r["mlups"] / r["roofline_mlups"]
         res["cases"].append(r)
         print(f"  {case:14s} {size:4d} {prec:7s} {ranks:5d} {r['threads']:3d} {r['mlups']:7.1f} "
-              f"{r['roofline_fraction']:8.0%} {1e3 * r['seconds_per_step']:8.2f} {r['bytes_per_cell']:7.0f}", flush=True)
+              f"{r['roofline_fraction']:8.0%} {1e3 * r['seconds_per_step']:8.2f} {r['bytes_per_cell']:7.0f} "
+              f"{r.get('full_step_vs_bare_kernel', float('nan')):7.2f}", flush=True)
     # summary ratios: (name, numerator case, denominator case, field), fp64 cases keyed by
     # (case, size, ranks, threads); 1 rank x all cores at size n unless noted
     def key(case, size=n, ranks=1, threads=cores):
@@ -243,6 +302,8 @@ def main_bench(args) -> int:
 
     ratios = [
         ("ranks2_vs_threads2", key("periodic", ranks=2, threads=1), key("periodic"), "mlups"),
+        # 1 rank x all threads against as many ranks x 1 thread (the issue's target: >= 0.95)
+        ("threads2_vs_ranks2", key("periodic"), key("periodic", ranks=2, threads=1), "mlups"),
         ("solid90_speedup_per_step", key("periodic"), key("solid90"), "seconds_per_step"),
         # cost per active cell of a free-surface step relative to the fluid-only kernel
         ("freesurface_cost_per_cell", key("periodic"), key("dambreak"), "mlups"),
@@ -255,6 +316,8 @@ def main_bench(args) -> int:
     ]
     by = {(c["case"], c["n"], c["ranks"], c["threads"]): c for c in res["cases"] if c["precision"] == "float64"}
     summary = {name: by[num][field] / by[den][field] for name, num, den, field in ratios if num in by and den in by}
+    if key("periodic") in by:  # the full step through the solver against the bare kernel, same run
+        summary["full_step_vs_bare_kernel"] = by[key("periodic")]["full_step_vs_bare_kernel"]
     res["summary"] = summary
     for k, v in summary.items():
         print(f"  {k}: {v:.2f}")
