@@ -171,11 +171,11 @@ class FreeSurface:
         nb = kf.build_band(self.shape_arr, self.conv_buf[:self.nconv], self.ghosts, f["flag"], self.band_mark,
                            self.band_buf)
         self.band = self.band_buf[:nb]
-        kf.close_after_filling(self.shape_arr, self.band, f["flag"], f["tmp"])
+        kf.close_layer(self.shape_arr, self.band, f["flag"], f["tmp"], True)
 
     def close_after_emptying(self):
         """Fluid neighbours of emptied cells become interface. Local; then the flags travel."""
-        kf.close_after_emptying(self.shape_arr, self.band, self.flat["flag"], self.flat["tmp"])
+        kf.close_layer(self.shape_arr, self.band, self.flat["flag"], self.flat["tmp"], False)
 
     def excess_shares(self):
         """Populations of new interface cells, and the excess mass shares of converted cells.

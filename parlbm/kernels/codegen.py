@@ -208,6 +208,23 @@ def wants_prefetch(population_bytes: int) -> bool:
     return llc == 0 or population_bytes > llc
 
 
+def load_generated(modname: str, src: str):
+    """Import generated kernel source `src` as module `modname` from the kernel cache folder
+    (written once, atomically: ranks may race to write the same file), so that numba's
+    on-disk cache (cache=True) finds it compiled on the next run."""
+    path = os.path.join(_cache_dir(), modname + ".py")
+    if not os.path.exists(path):
+        fd, tmp = tempfile.mkstemp(dir=_cache_dir(), suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(src)
+        os.replace(tmp, path)
+    spec = importlib.util.spec_from_file_location(modname, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[modname] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def stream_collide_kernels(shape, prefetch: bool = True):
     """(kernel reading copy 0 -> writing copy 1, kernel 1 -> 0) for a ghosted block shape;
     `prefetch`: with next_run_prefetch_lines (see wants_prefetch)."""
@@ -220,18 +237,7 @@ def stream_collide_kernels(shape, prefetch: bool = True):
     for path in (__file__, os.path.join(os.path.dirname(__file__), "prefetch.py")):
         with open(path, "rb") as fh:
             h.update(fh.read())
-    gen_hash = h.hexdigest()[:10]
     tag = hashlib.sha1(src.encode()).hexdigest()[:10]
-    modname = f"parlbm_sc_{shape[0]}_{shape[1]}_{shape[2]}_{gen_hash}_{tag}"
-    path = os.path.join(_cache_dir(), modname + ".py")
-    if not os.path.exists(path):
-        fd, tmp = tempfile.mkstemp(dir=_cache_dir(), suffix=".tmp")
-        with os.fdopen(fd, "w") as fh:
-            fh.write(src)
-        os.replace(tmp, path)  # atomic: ranks may race to write the same file
-    spec = importlib.util.spec_from_file_location(modname, path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[modname] = mod
-    spec.loader.exec_module(mod)
+    mod = load_generated(f"parlbm_sc_{shape[0]}_{shape[1]}_{shape[2]}_{h.hexdigest()[:10]}_{tag}", src)
     _LOADED[key] = (mod.stream_collide_01, mod.stream_collide_10)
     return _LOADED[key]

@@ -24,12 +24,9 @@ expression, so a Newtonian fluid through this path (cs = 0) is bit-identical to 
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import os
-import sys
-import tempfile
 
-from parlbm.kernels.codegen import _cache_dir, collide_lines, next_run_prefetch_lines, pull_and_moments_lines
+from parlbm.kernels.codegen import collide_lines, load_generated, next_run_prefetch_lines, pull_and_moments_lines
 from parlbm.lattice import C
 from parlbm import rheology as _rheology
 from parlbm.rheology import newton_modes
@@ -158,15 +155,6 @@ def rheology_kernels(shape, rheology, prefetch: bool = True):
     model, bgk, les, modes = var
     modname = (f"parlbm_rh_{shape[0]}_{shape[1]}_{shape[2]}_{model}_{'bgk' if bgk else 'trt'}"
                f"{'_les' if les else ''}_p{modes[0]}{modes[1]}_{_gen_hash()}_{tag}")
-    path = os.path.join(_cache_dir(), modname + ".py")
-    if not os.path.exists(path):
-        fd, tmp = tempfile.mkstemp(dir=_cache_dir(), suffix=".tmp")
-        with os.fdopen(fd, "w") as fh:
-            fh.write(src)
-        os.replace(tmp, path)  # atomic: ranks may race to write the same file
-    spec = importlib.util.spec_from_file_location(modname, path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[modname] = mod
-    spec.loader.exec_module(mod)
+    mod = load_generated(modname, src)
     _LOADED[key] = (mod.rheology_01, mod.rheology_10)
     return _LOADED[key]

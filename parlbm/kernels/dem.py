@@ -38,9 +38,8 @@ KEY_COMP = 64  # component index range in contact keys: key = partner * 64^2 + c
 # ----------------------------------------------------------------------------- quaternions
 
 @njit(cache=True, inline="always")
-def rotate(q, vx, vy, vz):
-    """R(q) v for a unit quaternion q = (w, x, y, z). Reads: q."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
+def _rotate(w, x, y, z, vx, vy, vz):
+    """R v for the unit quaternion (w, x, y, z)."""
     tx = 2.0 * (y * vz - z * vy)
     ty = 2.0 * (z * vx - x * vz)
     tz = 2.0 * (x * vy - y * vx)
@@ -48,13 +47,15 @@ def rotate(q, vx, vy, vz):
 
 
 @njit(cache=True, inline="always")
+def rotate(q, vx, vy, vz):
+    """R(q) v for a unit quaternion q = (w, x, y, z). Reads: q."""
+    return _rotate(q[0], q[1], q[2], q[3], vx, vy, vz)
+
+
+@njit(cache=True, inline="always")
 def rotate_t(q, vx, vy, vz):
-    """R(q)^T v (world -> body). Reads: q."""
-    w, x, y, z = q[0], -q[1], -q[2], -q[3]
-    tx = 2.0 * (y * vz - z * vy)
-    ty = 2.0 * (z * vx - x * vz)
-    tz = 2.0 * (x * vy - y * vx)
-    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
+    """R(q)^T v (world -> body): the rotation by the conjugate. Reads: q."""
+    return _rotate(q[0], -q[1], -q[2], -q[3], vx, vy, vz)
 
 
 @njit(cache=True, inline="always")

@@ -298,32 +298,21 @@ def build_band(shape, conv, ghosts, flag, mark_buf, band):
 
 
 @numba.njit(parallel=True, cache=True)
-def close_after_filling(shape, band, flag, out):
-    """Band cells: GAS next to a TO_FLUID cell -> NEW_IF; TO_GAS next to a TO_FLUID cell ->
-    INTERFACE (the filling wins). Reads flag; writes out, then copies it into flag (band)."""
+def close_layer(shape, band, flag, out, filling):
+    """Close the interface layer around this step's conversions, in the band cells. filling:
+    GAS next to a TO_FLUID cell -> NEW_IF, TO_GAS next to a TO_FLUID cell -> INTERFACE (the
+    filling wins); otherwise (after the flags of the filling travelled): FLUID next to a
+    TO_GAS cell -> IF_FROM_FLUID. Reads flag; writes out, then copies it into flag (band)."""
     nx, ny = shape[0], shape[1]
     sx, sy, sz = 1, nx, nx * ny
     for t in numba.prange(band.shape[0]):
         x = band[t]
         f = flag[x]
         out[x] = f
-        if (f == GAS or f == TO_GAS) and _has_neighbour(flag, x, TO_FLUID, sx, sy, sz):
-            out[x] = NEW_IF if f == GAS else INTERFACE
-    for t in numba.prange(band.shape[0]):
-        flag[band[t]] = out[band[t]]
-
-
-@numba.njit(parallel=True, cache=True)
-def close_after_emptying(shape, band, flag, out):
-    """Band cells: FLUID next to a TO_GAS cell -> IF_FROM_FLUID. Reads flag; writes out, then
-    copies it into flag (band)."""
-    nx, ny = shape[0], shape[1]
-    sx, sy, sz = 1, nx, nx * ny
-    for t in numba.prange(band.shape[0]):
-        x = band[t]
-        f = flag[x]
-        out[x] = f
-        if f == FLUID and _has_neighbour(flag, x, TO_GAS, sx, sy, sz):
+        if filling:
+            if (f == GAS or f == TO_GAS) and _has_neighbour(flag, x, TO_FLUID, sx, sy, sz):
+                out[x] = NEW_IF if f == GAS else INTERFACE
+        elif f == FLUID and _has_neighbour(flag, x, TO_GAS, sx, sy, sz):
             out[x] = IF_FROM_FLUID
     for t in numba.prange(band.shape[0]):
         flag[band[t]] = out[band[t]]
