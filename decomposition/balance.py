@@ -68,7 +68,7 @@ class CostModel:
     given the same observations (the balancer gathers them).
     """
 
-    def __init__(self, names, fallback, overhead=0.0, window=8, prior=1e-4):
+    def __init__(self, names, fallback, overhead=0.0, window=8, prior=3e-3):
         self.names = tuple(str(n) for n in names)
         self.fallback = np.asarray(fallback, float)
         if self.fallback.shape != (len(self.names),) or np.any(self.fallback <= 0):

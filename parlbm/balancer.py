@@ -12,6 +12,10 @@ and step (stream-collide), interface 100 ns (exchange, reconstruction, conversio
 2 ns (flag scans, stability-check moments), solid 3 ns (wall slots), a particle cell 20 ns
 (until the coupling measures it), a particle 1 us per DEM step; fixed 0.3 ms per step.
 
+The measure is the series column's: each rank's wall time in its steps, the time in halo
+exchanges left out (Run.compute_seconds). The first interval of a run (its first step loads
+or compiles the kernels) is not fitted, and the first step after a re-split is not counted.
+
 Collective: maybe_rebalance must be called on every rank at the same step (a Simulation
 callback on a step schedule).
 """
@@ -51,8 +55,12 @@ class Balancer:
         self.model = B.CostModel(KINDS, FALLBACK, FALLBACK_OVERHEAD)
         self.history = []
         self.seconds = 0.0  # re-split wall seconds (max over ranks), all re-splits
+        self.first_step_seconds = 0.0  # the first steps after them (kernel loads or compiles)
         self.checks = 0
         self.measured = []  # (steps, measured imbalance) of every interval, for the time average
+        # the first interval holds the run's first step, which loads or compiles the kernels:
+        # measured, but neither fitted nor averaged
+        self._warmup = True
         self._mark()
 
     def attach(self):
@@ -124,11 +132,21 @@ class Balancer:
         S = np.array([g[1] for g in gathered])
         self.checks += 1
         measured = B.imbalance(S)
-        if steps > 0:
+        if self.history and "first_step_seconds" not in self.history[-1]:
+            # the first step on the new blocks loads (or compiles) their kernels
+            first = comm.allreduce(run.first_step_seconds, op=_max())
+            self.history[-1]["first_step_seconds"] = first
+            self.first_step_seconds += first
+            if self.verbose:
+                print(f"first step after the re-split at step {self.history[-1]['step']}: {first:.2f} s "
+                      "(kernels of the new block shapes loaded or compiled)", flush=True)
+        if steps > 0 and not self._warmup:
             self.model.observe(C, steps, S)
             self.measured.append((steps, measured))
+        self._warmup = False
         self.model.fit()
         self._mark()
+        self._record()
         if not (self.force or measured > self.threshold):
             return None
         old = run.grid.cuts
@@ -168,12 +186,38 @@ class Balancer:
             from parlbm import output
 
             info.setdefault("rebalance", []).append(entry)
+            self._record()
             output.write_run_json(comm, run.out_dir, info)
         return entry
+
+    def _record(self):
+        """The totals in run.json's `load_balance` (written with the run's timings at its end)."""
+        info = getattr(self.run, "_run_info", None)
+        if info is not None:
+            info["load_balance"] = {"every": self.every, "threshold": self.threshold, "checks": self.checks,
+                                    "rebalance_count": len(self.history), "resplit_seconds": self.seconds,
+                                    "first_step_seconds": self.first_step_seconds,
+                                    "mean_imbalance": self.mean_imbalance(),
+                                    "cost_model": self.model.describe(),
+                                    "cuts": [list(c) for c in self.run.grid.cuts]}
+
+    def summary(self):
+        """One line for the end of a run."""
+        m = self.mean_imbalance()
+        imb = f"time-averaged imbalance {m:.3f}" if m is not None else "no interval measured"
+        return (f"load balance: {len(self.history)} re-split(s) in {self.checks} checks, {self.seconds:.2f} s "
+                f"moving and rebuilding, {self.first_step_seconds:.2f} s in the first steps after them; {imb}; "
+                f"cost model {self.model.describe()}")
 
     def mean_imbalance(self):
         """Time-averaged measured imbalance over the checked intervals (weighted by steps)."""
         if not self.measured:
             return None
-        w = np.array([s for s, _ in self.measured], float)
-        return float((w * np.array([m for _, m in self.measured])).sum() / w.sum())
+        w = np.array([m[0] for m in self.measured], float)
+        return float((w * np.array([m[1] for m in self.measured])).sum() / w.sum())
+
+
+def _max():
+    from mpi4py import MPI
+
+    return MPI.MAX

@@ -105,7 +105,8 @@ class Run:
         self.timestep.advance()
         if self._exclude_next:
             self._exclude_next = False
-            self.resplit_seconds += _time.perf_counter() - t
+            self.first_step_seconds = _time.perf_counter() - t
+            self.resplit_seconds += self.first_step_seconds
             self.excluded_steps += 1
             return
         self.compute_seconds += _time.perf_counter() - t - (self.timestep.exchange_seconds - ex)
@@ -114,9 +115,11 @@ class Run:
     _exclude_next = False   # the next step is the first after a re-split
     resplit_seconds = 0.0   # wall seconds of the re-splits on this rank (first steps after them included)
     excluded_steps = 0      # steps left out of compute_seconds (the first after each re-split)
+    first_step_seconds = 0.0  # wall seconds of the first step after the last re-split
     rebalance_count = 0     # re-splits done
     CHECKPOINT_COVERAGE = {"_exclude_next": "timing only (a re-split's first step)",
                            "resplit_seconds": "timing only", "excluded_steps": "timing only",
+                           "first_step_seconds": "timing only",
                            "rebalance_count": "bookkeeping of this process (series column)"}
 
     def resplit(self, cuts):
@@ -210,6 +213,8 @@ class Run:
         self.particle_count = sum(ph.particle_count() for ph in self.phases)
         row.update({"particle_count": self.particle_count, "imbalance": cmax / cmean if cmean > 0 else 1.0,
                     "wall_seconds": now - self.sim.wall_start if self.sim.wall_start else 0.0})
+        if self._balanced():
+            row["rebalance_count"] = self.rebalance_count
         forces = [f for f in (ph.obstacle_forces() for ph in self.phases) if f is not None]
         total = sum(forces[1:], forces[0]) if forces else np.zeros((0, 3))
         for o, obst in enumerate(self.scene.obstacles):
@@ -218,7 +223,12 @@ class Run:
         return row
 
     def series_columns(self):
-        return SERIES_HEAD + [c for ph in self.phases for c in ph.columns] + SERIES_TAIL
+        balance = ["rebalance_count"] if self._balanced() else []
+        return SERIES_HEAD + [c for ph in self.phases for c in ph.columns] + SERIES_TAIL + balance
+
+    def _balanced(self):
+        """Whether the scene asks for load balancing on more than one rank (parlbm.balancer)."""
+        return self.scene.parallel.balance is not None and self.comm.Get_size() > 1
 
     def clipped_fraction(self):
         """Fraction of the active cells whose relaxation time was clipped in the last step. Collective."""
@@ -464,11 +474,18 @@ def main_run(args) -> int:
             print(f"parlbm run {scene.name}: {p.shape[0]}x{p.shape[1]}x{p.shape[2]} cells on {comm.Get_size()} "
                   f"rank(s), grid {list(run.grid.dims)}, dx = {p.dx:g} m, dt = {p.dt:.4g} s, {p.steps} steps, "
                   f"tau = {p.tau:.4f}; output in {out}", flush=True)
-    if scene.parallel.balance is not None and comm.Get_rank() == 0 and not args.quiet:
-        print("warning: parallel.balance is accepted but dynamic load balancing is not implemented yet: "
-              "the slabs keep their initial equal split", file=sys.stderr, flush=True)
+    balancer = None
+    if scene.parallel.balance is not None:
+        if comm.Get_size() > 1:
+            from parlbm.balancer import Balancer
+
+            balancer = Balancer(run, log=not args.quiet).attach()
+        elif comm.Get_rank() == 0 and not args.quiet:
+            print("note: parallel.balance: one rank, nothing to balance", file=sys.stderr, flush=True)
     run.run(args.steps)
     stop.uninstall()
+    if balancer is not None and comm.Get_rank() == 0 and not args.quiet:
+        print(balancer.summary(), flush=True)
     if run.stop_reason is not None:
         if comm.Get_rank() == 0:
             how = f"wall time limit ({args.wall_time:g} s)" if run.stop_reason == "wall time" else run.stop_reason
