@@ -55,6 +55,16 @@ class _Serial:
         return v
 
 
+# The checkpoint coverage (tests/test_checkpoint.py): every field of the particle store is a
+# column of the state entry dem/particles (Granular.state: the owned records); ghost rows are
+# re-derived by the next step's distribution. Declared here, where the store's state is kept.
+ParticleStore.CHECKPOINT_COVERAGE = {k: "the owned rows are state dem/particles; ghost rows and the spare contact "
+                                        "history buffers are re-derived by the next step"
+                                     for k in ("id", "x", "v", "q", "w", "m", "inertia", "radius", "mat", "shape",
+                                               "gx", "gw", "gq", "f", "t", "hf", "ht", "hn", "hkey", "hxi",
+                                               "hn2", "hkey2", "hxi2", "n", "ng")}
+
+
 class Granular:
     """DEM phase of a scene on the ranks of ``grid`` (a ProcessGrid over ``comm``; None: made
     from the scene with its domain.dx cells and parallel.grid). Collective construction.
@@ -67,6 +77,17 @@ class Granular:
     ``fixed_material``: name of a material whose particles are held in place (a rough bed of
     glued grains: they take part in contacts but never move).
     """
+
+    CHECKPOINT_COVERAGE = {
+        "step_count": "state dem/clock", "time": "state dem/clock", "dt": "state dem/clock",
+        "_primed": "state dem/clock",
+        "_cx": "scratch of a step (component positions)", "_cr": "scratch of a step (component radii)",
+        "_cpar": "scratch of a step", "_cloc": "scratch of a step", "_cfirst": "scratch of a step",
+        "_ckey": "scratch of a step", "_cf": "scratch of a step (contact forces, obstacle_forces)",
+        "_ck": "scratch of a step", "_ncont": "scratch of a step (contact counts)",
+        "_comp_cap": "scratch capacity", "_forces_valid": "derived: the contacts of the last step",
+        "timers": "timing only",
+    }
 
     def __init__(self, scene, comm, grid=None, dt=None, integrator="gear", max_contacts=24,
                  rolling_friction=0.0, gravity=None, fixed_material=None):

@@ -676,13 +676,15 @@ class CouplingPhase(Phase):
         self.rows = take  # < n: owned row; else ghost row take - n
         sel = both[take]
         d = self.dx
-        return {"id": sel["id"], "x": sel["x0"] / d, "q": sel["q"], "v": sel["v"] * (self.dt / d),
+        # "xl", not "x": the checkpoint entry of these rows is a book every rank reads whole
+        # (decomposition.redistribute routes rows with an "x" column to their owners)
+        return {"id": sel["id"], "xl": sel["x0"] / d, "q": sel["q"], "v": sel["v"] * (self.dt / d),
                 "w": sel["w"] * self.dt, "shape": sel["shape"], "radius": sel["radius"] / d,
                 "m": self.run.units.mass_lattice(sel["m"])}
 
     def _map(self, rows=None):
         m = self._gather() if rows is None else rows
-        changed = self.cp.map(m["x"], m["q"], m["v"], m["w"], m["shape"], m["radius"], m["id"])
+        changed = self.cp.map(m["xl"], m["q"], m["v"], m["w"], m["shape"], m["radius"], m["id"])
         self.mapped = m
         if changed or rows is not None:
             self.fluid.rebuild_runs()

@@ -59,6 +59,9 @@ SCENES = {
                     ["time.end=0.006", "output.every=0.003"], 60),
     "open_faces": (os.path.join(REPO, "tests", "scenes", "open_channel.toml"),
                    ["time.end=0.2", "output.every=0.1"], 100),
+    "coupling": (os.path.join(REPO, "jobs", "scenes", "settling_sphere.toml"),
+                 ["time.end=0.01", "output.every=0.005", "domain.gravity=[0.0, 0.0, -98.1]",
+                  "time.characteristic_velocity=0.2"], 50),
 }
 # 400 steps, a snapshot and a series row every 100 steps (so 200 is an output step both ways).
 SETS = ["time.end=0.04", "output.every=0.01"]

@@ -1,0 +1,171 @@
+"""A coupled scene (fluid + spheres and tetrahedral clumps, parlbm.phases.CouplingPhase) gives
+the same bits on 1 rank and on this run's ranks: particle trajectories (positions,
+velocities, orientations, hydrodynamic force and torque) and fields; and a restart on
+another rank count (1 -> N, N -> 1) continues bit for bit.
+
+Run: mpiexec -n 3 python -m pytest --with-mpi tests/mpi/test_coupling_mpi.py
+"""
+import os
+import tempfile
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from parlbm.checkpoint import read_checkpoint
+from parlbm.runner import Run
+from parlbm.scene import load_scene
+
+pytestmark = [pytest.mark.mpi(min_size=2), pytest.mark.timeout(600)]
+
+N = 60  # steps before and after the checkpoint
+# Spheres moving across the block cuts of 2 and 3 slabs along x (x = 18 and 12, 24 cells) and
+# across the periodic face x = 0, and four tetrahedra; periodic in x and y, walls in z.
+SCENE = """
+name = "coupling_invariance"
+[domain]
+size = [0.036, 0.03, 0.024]
+dx = 0.001
+periodic = [true, true, false]
+gravity = [0.0, 0.0, -9.81]
+[time]
+end = 0.012
+dt = 1.0e-4
+[boundary]
+z_min = "no_slip"
+z_max = "no_slip"
+[fluid]
+density = 1000.0
+viscosity = 1.0
+[particles]
+[[particles.material]]
+name = "grain"
+density = 8000.0
+young_modulus = 1.0e6
+poisson_ratio = 0.3
+restitution = 0.3
+friction = 0.3
+[[particles.particle]]
+position = [0.0175, 0.006, 0.008]
+velocity = [0.15, 0.02, 0.0]
+angular_velocity = [0.0, 0.0, 20.0]
+diameter = 0.006
+material = "grain"
+[[particles.particle]]
+position = [0.0125, 0.018, 0.016]
+velocity = [-0.15, 0.0, 0.01]
+diameter = 0.006
+material = "grain"
+[[particles.particle]]
+position = [0.0005, 0.012, 0.012]
+velocity = [-0.12, 0.05, 0.0]
+diameter = 0.005
+material = "grain"
+[[particles.particle]]
+position = [0.0245, 0.005, 0.018]
+velocity = [0.1, -0.1, 0.0]
+diameter = 0.006
+material = "grain"
+[[particles.group]]
+material = "grain"
+shape = "tetrahedron"
+diameter = 0.005
+count = 4
+region = { shape = "box", min = [0.0, 0.0, 0.003], max = [0.036, 0.024, 0.021] }
+placement = "random"
+seed = 11
+[output]
+every = 0.003
+fields = ["flag", "velocity", "pressure"]
+particles = true
+"""
+
+
+@pytest.fixture(scope="module")
+def scene_path():
+    path = None
+    if MPI.COMM_WORLD.rank == 0:
+        d = tempfile.mkdtemp(prefix="parlbm-coupling-")
+        path = os.path.join(d, "coupling_invariance.toml")
+        with open(path, "w") as fh:
+            fh.write(SCENE)
+    return MPI.COMM_WORLD.bcast(path, root=0)
+
+
+@pytest.fixture
+def shared_dir(tmp_path):
+    return MPI.COMM_WORLD.bcast(str(tmp_path), root=0)
+
+
+def make(path, comm, out=None, sets=()):
+    return Run(load_scene(path, list(sets)), comm, out, progress=False)
+
+
+def gathered(run, comm):
+    """(fields {name: global array}, particles {name: array sorted by id}) on every rank."""
+    f = run.fields(("flag", "velocity", "pressure"))
+    parts = comm.allgather((run.sub.global_slices(), f))
+    fields = {}
+    for name in f:
+        b = f[name]
+        g = np.empty(tuple(run.grid.global_shape) + b.shape[3:], b.dtype)
+        for sl, blk in parts:
+            g[sl] = blk[name]
+        fields[name] = g
+    p = run.granular.snapshot_particles()
+    allp = comm.allgather(p)
+    cols = {k: np.concatenate([q[k] for q in allp]) for k in p}
+    order = np.argsort(cols["id"])
+    return fields, {k: v[order] for k, v in cols.items()}
+
+
+def assert_same(a, b, what):
+    fa, pa = a
+    fb, pb = b
+    for k in fa:
+        assert np.array_equal(fa[k], fb[k]), f"{what}: field {k} differs"
+    assert set(pa) == set(pb)
+    for k in pa:
+        assert np.array_equal(pa[k], pb[k]), f"{what}: particle {k} differs"
+
+
+def serial(fn):
+    """fn() on rank 0 (COMM_SELF runs), its result on every rank."""
+    comm = MPI.COMM_WORLD
+    out = fn() if comm.rank == 0 else None
+    return comm.bcast(out, root=0)
+
+
+def test_rank_invariance_and_restart(scene_path, shared_dir):
+    comm = MPI.COMM_WORLD
+    ref0 = serial(lambda: gathered(make(scene_path, MPI.COMM_SELF), MPI.COMM_SELF))
+    ref = serial(lambda: gathered(make(scene_path, MPI.COMM_SELF).run(2 * N), MPI.COMM_SELF))
+    moved = np.abs(ref[1]["position"] - ref0[1]["position"]).max(axis=0) / 1e-3
+    assert moved[0] > 1.0, moved  # cells: the spheres crossed cells, the cuts and the periodic face
+    assert np.abs(ref[1]["hydro_force"]).max() > 0
+    assert (ref[0]["flag"] == 4).sum() > 0
+    # straight on N ranks, two process grids
+    for grid in ("auto", f"[1,{comm.size},1]"):
+        sets = [f"parallel.grid={grid}" if grid != "auto" else 'parallel.grid="auto"']
+        got = gathered(make(scene_path, comm, sets=sets).run(2 * N), comm)
+        assert_same(ref, got, f"{comm.size} ranks, grid {grid}")
+    # N ranks -> checkpoint -> 1 rank
+    a = make(scene_path, comm, os.path.join(shared_dir, "a")).run(N)
+    path = comm.bcast(a.last_checkpoint[1], root=0)
+
+    def one():
+        b = make(scene_path, MPI.COMM_SELF, os.path.join(shared_dir, "b"))
+        assert read_checkpoint(path, b) == N
+        return gathered(b.run(N), MPI.COMM_SELF)
+
+    assert_same(ref, serial(one), f"restart {comm.size} -> 1")
+
+    # 1 rank -> checkpoint -> N ranks
+    def first():
+        c = make(scene_path, MPI.COMM_SELF, os.path.join(shared_dir, "c")).run(N)
+        return c.last_checkpoint[1]
+
+    path = serial(first)
+    d = make(scene_path, comm, os.path.join(shared_dir, "d"))
+    assert read_checkpoint(path, d) == N
+    assert_same(ref, gathered(d.run(N), comm), f"restart 1 -> {comm.size}")
