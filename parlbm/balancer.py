@@ -16,6 +16,10 @@ The measure is the series column's: each rank's wall time in its steps, the time
 exchanges left out (Run.compute_seconds). The first interval of a run (its first step loads
 or compiles the kernels) is not fitted, and the first step after a re-split is not counted.
 
+Before the cuts are computed, the plane costs of each slab are scaled so that the slab's
+predicted cost is its measured cost (Balancer._corrected): the fit sets how the cost is spread
+over the planes, the measurement how much each slab really costs.
+
 Collective: maybe_rebalance must be called on every rank at the same step (a Simulation
 callback on a step schedule).
 """
@@ -108,6 +112,24 @@ class Balancer:
         local[:, 5] = B.item_plane_counts(self._positions(), 0.0, run.scene.domain.dx, axis, n)
         return self.model.costs(B.global_plane_counts(run.comm, local))
 
+    def _corrected(self, costs, axis, per_step):
+        """Plane costs along `axis` scaled, slab by slab of the current cuts, so that each
+        slab's predicted cost is its measured one (`per_step`: seconds per step of each rank):
+        what the fitted weights miss (a kind of cell that costs more in one place than in
+        another, cache effects) is then corrected by the measurement itself. Factors are kept
+        within [1/4, 4]."""
+        grid = self.run.grid
+        p = grid.dims[axis]
+        others = grid.size // p
+        pred = B.block_costs(costs, grid.cuts[axis]) / others  # per rank of each slab, fixed time left out
+        slab = np.array([grid.coords_of(r)[axis] for r in range(grid.size)])
+        meas = np.array([per_step[slab == c].mean() for c in range(p)]) - self.model.overhead
+        factor = np.ones(p)
+        ok = pred > 0
+        factor[ok] = np.clip(np.maximum(meas[ok], 0.0) / pred[ok], 0.25, 4.0)
+        planes = np.repeat(np.arange(p), np.diff(grid.cuts[axis]))
+        return costs * factor[planes]
+
     def min_width(self):
         """Planes every block keeps: the fluid's ghost layer and free-surface band, and the
         particles' ghost range (two bounding radii of the largest)."""
@@ -140,7 +162,8 @@ class Balancer:
             if self.verbose:
                 print(f"first step after the re-split at step {self.history[-1]['step']}: {first:.2f} s "
                       "(kernels of the new block shapes loaded or compiled)", flush=True)
-        if steps > 0 and not self._warmup:
+        usable = steps > 0 and not self._warmup
+        if usable:
             self.model.observe(C, steps, S)
             self.measured.append((steps, measured))
         self._warmup = False
@@ -156,9 +179,11 @@ class Balancer:
             if p == 1:
                 continue
             costs = self.plane_costs(a)
+            if usable:
+                costs = self._corrected(costs, a, S / steps)
             cut = B.new_cuts(costs, p, min(self.min_width(), run.grid.global_shape[a] // p))
             new[a] = cut
-            over = self.model.overhead
+            over = self.model.overhead * (run.grid.size // p)  # per slab: its blocks' fixed time
             pred_old = max(pred_old, B.imbalance(B.block_costs(costs, old[a]) + over))
             pred_new = max(pred_new, B.imbalance(B.block_costs(costs, cut) + over))
         if self.propose is not None:
