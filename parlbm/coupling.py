@@ -94,6 +94,7 @@ class Coupling:
         self.n_cov = self.n_unc = 0
         self._alloc_links(256)
         self.n_links = 0
+        self._surf_prev = None  # the surface cells the links were built from
         # refill densities: a scalar ghosted field (x fastest, as F) with its halo
         nx, ny, nz = (int(v) for v in self.dims)
         self.rho_flat = np.zeros(G)
@@ -249,12 +250,17 @@ class Coupling:
                   self.refill_mode, self.unc_mass, self.imp_force, self.imp_torque, self.acc_imp)
         self.book_covered += float(np.sum(self.cov_mass[:n_cov]))
         self.book_uncovered += float(np.sum(self.unc_mass[:n_unc]))
-        # links
-        m = self._build_links()
-        if m > self.link_x.shape[0]:
-            self._alloc_links(max(m, 2 * self.link_x.shape[0]))
+        # links: the same as the last map's when no cell changed and the surface cells are the
+        # same list (a link is a fluid cell, a direction and an index into that list)
+        same = (n_cov + n_unc == 0 and self._surf_prev is not None and self._surf_prev.size == self.n_surf
+                and np.array_equal(self._surf_prev, self.surf[:self.n_surf]))
+        if not same:
             m = self._build_links()
-        self.n_links = m
+            if m > self.link_x.shape[0]:
+                self._alloc_links(max(m, 2 * self.link_x.shape[0]))
+                m = self._build_links()
+            self.n_links = m
+            self._surf_prev = self.surf[:self.n_surf].copy()
         return n_cov + n_unc > 0
 
     def _alloc_links(self, cap):

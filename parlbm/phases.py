@@ -604,6 +604,8 @@ class CouplingPhase(Phase):
     columns = ("hydro_force_x", "hydro_force_y", "hydro_force_z")
     HYDRO = "held"  # "averaged" keeps the last step's force by id on each rank: not rank-invariant
     LUBRICATION = True
+    REFILL = "equilibrium"  # of the uncovered cells (parlbm.coupling.Coupling; "neq" measured, see the class doc)
+    IMPULSE = True  # the covered and uncovered cells' momentum goes to the particle
     CHECKPOINT_COVERAGE = {
         "mapped": "state coupling/mapped (the particles as the last map put them on the lattice); "
                   "flags, cells and links are re-derived from it",
@@ -624,7 +626,7 @@ class CouplingPhase(Phase):
         g = self.granular = granular_phase.granular
         p = run.units
         self.dx, self.dt = p.dx, p.dt
-        self.cp = Coupling(self.fluid, g.shapes)
+        self.cp = Coupling(self.fluid, g.shapes, refill=self.REFILL, impulse=self.IMPULSE)
         granular_phase.substeps = g.substeps(p.dt)
         s = g.store
         sh = g.shapes
@@ -693,7 +695,9 @@ class CouplingPhase(Phase):
         """Hydrodynamic force and torque on the owned particles (SI) into the DEM. Collective."""
         g, cp, p = self.granular, self.cp, self.run.units
         n = g.store.n
-        terms = cp.forces_fixed().astype(np.float64)  # integer valued: exact in return_sums
+        terms = cp.forces_fixed().astype(np.float64)  # integer valued: exact in return_sums below 2^52
+        if len(terms) and np.abs(terms).max() >= 2.0 ** 52:
+            raise FloatingPointError("coupling: a particle's hydrodynamic force sum is out of the fixed-point range")
         own = self.rows < n
         tot = g.mig.return_sums(g.store.id[:n], self.rows[own], terms[own], self.ghost_ids, self.rows[~own] - n,
                                 terms[~own]) if g.mig.links else self._own_sums(terms, self.rows, n)

@@ -276,7 +276,11 @@ def _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque):
     torque[p, 2] += rx * fy - ry * fx
 
 
-FORCE_EXP = 50  # per-particle sums in fixed point: each term rounded to a multiple of 2^-50 (lattice units)
+# Per-particle sums in fixed point: each term rounded to a multiple of 2^-54 (lattice units; a
+# term must stay below 2^(63 - 54) = 512: a link's force is below 1, its torque below 1 times
+# the lever arm in cells). With 2^-50 the rounding of a co-moving sphere's links repeated
+# itself step after step: 4.8e-12 of the Stokes scale over 120 steps (test_galilean_invariance).
+FORCE_EXP = 54
 
 
 @numba.njit(inline="always")
@@ -286,10 +290,9 @@ def _acc_add(acc, p, k, v):
     2^-FORCE_EXP, 0 <= low < 2^26) of v rounded to 2^-FORCE_EXP. Integer sums are exact in any
     order: a particle's sum over the links of all ranks does not depend on the decomposition
     (Coupling.forces_fixed, Migrator.return_sums)."""
-    iv = np.int64(np.rint(v * 1125899906842624.0))  # 2^FORCE_EXP
-    h = iv >> 26
+    h, low = _q(v)
     acc[p, k] += h
-    acc[p, 6 + k] += iv - (h << 26)
+    acc[p, 6 + k] += low
 
 
 @numba.njit(inline="always")
@@ -306,27 +309,40 @@ PREFETCH = 16
 MASS_EXP = 50  # the links' mass is also summed in fixed point, multiples of 2^-50 (as kernels.boundary.INFLOW_EXP)
 
 
+@numba.njit(inline="always")
+def _q(v):
+    """(high, low) parts of v rounded to a multiple of 2^-FORCE_EXP (see _acc_add)."""
+    iv = np.int64(np.rint(v * 18014398509481984.0))  # 2^FORCE_EXP
+    h = iv >> 26
+    return h, iv - (h << 26)
+
+
 @numba.njit(cache=True)
 def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, rho_w, galilean,
                    force, torque, acc):
-    """fill_moving_links and link_forces in one pass over the links (the same values and
-    order; one visit of each link's two populations instead of two). Returns (dm, hi, lo):
-    the mass the next streaming moves from the particles into the fluid through the links,
-    the sum over links of (slot value - f*_qb(x)) in link order, and the same as a fixed-point
-    integer hi 2^26 + lo in units of 2^-MASS_EXP (each link's term rounded: integer sums are
-    exact in any order, so a sum over ranks does not depend on the decomposition). The two
-    cache lines of the link PREFETCH ahead are asked for (kernels.prefetch). acc (n, 12)
-    int64, zeroed first: each link's force and torque also in fixed point (_acc_add)."""
+    """fill_moving_links and link_forces in one pass over the links (one visit of each link's
+    two populations instead of two). Returns (dm, hi, lo): the mass the next streaming moves
+    from the particles into the fluid through the links, the sum over links of (slot value -
+    f*_qb(x)) in link order, and the same as a fixed-point integer hi 2^26 + lo in units of
+    2^-MASS_EXP (each link's term rounded: integer sums are exact in any order, so a sum over
+    ranks does not depend on the decomposition). The two cache lines of the link PREFETCH
+    ahead are asked for (kernels.prefetch).
+
+    acc (n, 12) int64, zeroed first: each link's force and torque in fixed point (_acc_add),
+    summed in registers while consecutive links belong to one particle (links come by
+    direction, then by cell in particle order). force and torque (n, 3) get the value of acc
+    (the link_forces sums to the fixed-point rounding, about 1e-15 per link)."""
     nx, ny = shape[0], shape[1]
     sy = nx
     sz = nx * ny
-    force[:] = 0.0
-    torque[:] = 0.0
     acc[:] = 0
     dm = 0.0
     hi = np.int64(0)
     lo = np.int64(0)
     scale = 2.0 ** MASS_EXP
+    cur = -1
+    h0 = h1 = h2 = h3 = h4 = h5 = np.int64(0)
+    l0 = l1 = l2 = l3 = l4 = l5 = np.int64(0)
     for l in range(n_links):
         if l + PREFETCH < n_links:
             xa = link_x[l + PREFETCH]
@@ -336,6 +352,23 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         x = link_x[l]
         q = np.int64(link_q[l])
         p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
+        if p != cur:
+            if cur >= 0:
+                acc[cur, 0] += h0
+                acc[cur, 1] += h1
+                acc[cur, 2] += h2
+                acc[cur, 3] += h3
+                acc[cur, 4] += h4
+                acc[cur, 5] += h5
+                acc[cur, 6] += l0
+                acc[cur, 7] += l1
+                acc[cur, 8] += l2
+                acc[cur, 9] += l3
+                acc[cur, 10] += l4
+                acc[cur, 11] += l5
+            cur = p
+            h0 = h1 = h2 = h3 = h4 = h5 = np.int64(0)
+            l0 = l1 = l2 = l3 = l4 = l5 = np.int64(0)
         cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
         fin = F[base + _OPP[q] * G + x]
         fout = fin + 6.0 * _W[q] * rho_w * cu
@@ -347,13 +380,43 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         hi += h
         lo += v - (h << 26)
         fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean)
-        force[p, 0] += fx
-        force[p, 1] += fy
-        force[p, 2] += fz
-        torque[p, 0] += ry * fz - rz * fy
-        torque[p, 1] += rz * fx - rx * fz
-        torque[p, 2] += rx * fy - ry * fx
-        _acc_force(acc, p, fx, fy, fz, rx, ry, rz)
+        a, b = _q(fx)
+        h0 += a
+        l0 += b
+        a, b = _q(fy)
+        h1 += a
+        l1 += b
+        a, b = _q(fz)
+        h2 += a
+        l2 += b
+        a, b = _q(ry * fz - rz * fy)
+        h3 += a
+        l3 += b
+        a, b = _q(rz * fx - rx * fz)
+        h4 += a
+        l4 += b
+        a, b = _q(rx * fy - ry * fx)
+        h5 += a
+        l5 += b
+    if cur >= 0:
+        acc[cur, 0] += h0
+        acc[cur, 1] += h1
+        acc[cur, 2] += h2
+        acc[cur, 3] += h3
+        acc[cur, 4] += h4
+        acc[cur, 5] += h5
+        acc[cur, 6] += l0
+        acc[cur, 7] += l1
+        acc[cur, 8] += l2
+        acc[cur, 9] += l3
+        acc[cur, 10] += l4
+        acc[cur, 11] += l5
+    hs = 2.0 ** (26 - FORCE_EXP)
+    ls = 2.0 ** -FORCE_EXP
+    for p in range(force.shape[0]):
+        for k in range(3):
+            force[p, k] = acc[p, k] * hs + acc[p, 6 + k] * ls
+            torque[p, k] = acc[p, 3 + k] * hs + acc[p, 9 + k] * ls
     return dm, hi, lo
 
 
