@@ -23,6 +23,7 @@ phase adds its pieces to the slots; nothing else branches on it.
 from __future__ import annotations
 
 import math
+import sys
 import time as _time
 
 import numpy as np
@@ -229,6 +230,7 @@ class FluidPhase(Phase):
         self.fluid = Fluid(sub, flag, bid, self.table, p.tau, scene.fluid.collision, p.gravity_lattice, dtype,
                            scene.fluid.trt_magic, rheology)
         self.surface = None  # the free-surface phase, when there is one
+        self.clipping_warning = None  # said once per run (_clipping)
 
     def start(self):
         """Initial populations at rest (hydrostatic); a free surface initialises its own. Collective."""
@@ -349,8 +351,30 @@ class FluidPhase(Phase):
         return {"fluid_mass": self.liquid_mass() * cell_mass,
                 "boundary_mass_in": self.fluid.boundary_inflow_global(comm) * cell_mass, "kinetic_energy": ke,
                 "max_velocity": p.velocity_si(umax), "front_position_x": front if math.isfinite(front) else "",
-                "tau_clipped_fraction": self.clipped_fraction(),
+                "tau_clipped_fraction": self._clipping(self.clipped_fraction()),
                 "mlups": steps * run.count_work() / wall / 1e6 if steps else 0.0}
+
+    CLIPPED_WARN = 0.25  # fraction of clipped cells above which a stiff plug may be too soft
+
+    def _clipping(self, frac):
+        """Warn once (rank 0, with the progress lines) when many cells are clipped at a tau_max
+        that leaves unyielded regions a fluid less than 100 times more viscous than the flowing
+        one: their speed is then off by about (nu_p / nu_max) (y0 / (h - y0))^2 (a Bingham
+        channel three quarters plug: 63% at tau_max = 5, 2.6% at 500; tests/test_stability_extremes.py)."""
+        rh = self.fluid.rheology
+        if rh is None or frac <= self.CLIPPED_WARN or self.clipping_warning is not None:
+            return frac
+        ratio = (rh.tau_max - 0.5) / max(rh.tau0 - 0.5, 1e-12)
+        if ratio >= 100.0:
+            return frac
+        self.clipping_warning = (
+            f"{frac:.0%} of the liquid cells have their relaxation time clipped at t = {self.run.sim.time:.4g} s: "
+            f"with fluid.tau_max = {rh.tau_max:g} an unyielded region is a fluid only {ratio:.3g} times more viscous "
+            f"than the flowing one, so plugs creep (a channel three quarters plug: 63% off at tau_max = 5); "
+            f"raise fluid.tau_max (e.g. {100 * (rh.tau0 - 0.5) + 0.5:.3g}) and lower time.dt if check asks")
+        if self.run.sim.progress:
+            print(f"warning: {self.clipping_warning}", file=sys.stderr, flush=True)
+        return frac
 
     def obstacle_forces(self):
         forces = self.fluid.obstacle_forces_global(self.run.comm)
@@ -588,10 +612,16 @@ class CouplingPhase(Phase):
     """Fluid-particle coupling (parlbm.coupling.Coupling): the particles are moving solids of
     the lattice (moving bounce-back, momentum exchange, covered and uncovered cells), and
     each run step of the fluid's dt is one lattice-Boltzmann step followed by `substeps` DEM
-    steps (Granular.substeps) with the hydrodynamic force and torque of that step held fixed
-    (HYDRO = "held"; "averaged": the mean of this step's and the last step's, measured, see
-    tests/test_coupling_run.py). Buoyancy comes from the fluid's pressure on the links: the
-    fluid carries gravity, the DEM the grains' full weight.
+    steps (Granular.substeps) with a hydrodynamic force and torque held over them: HYDRO =
+    "averaged" (default), the mean of the momentum exchange of this step and the last one, or
+    "held", this step's. Measured on the settling sphere (jobs/scenes/settling_sphere.toml,
+    tau 0.74, 3000 steps): the same settling speed (7.6219 and 7.6218 mm/s) and fluctuation
+    (4.39%, from the cells the sphere crosses). At low viscosity the step's force alone is
+    unstable: a sphere of twice the liquid's density started at 0.015 (lattice) in a liquid
+    at rest with tau 0.515 gets forces alternating in sign and growing each step (blown up
+    after 50 steps; the non-equilibrium populations alternate when tau is near 1/2); with the
+    average it slows down smoothly, also at tau 0.503. Buoyancy comes from the fluid's
+    pressure on the links: the fluid carries gravity, the DEM the grains' full weight.
 
     Pieces: "map" (ghost copies of the particles near the block faces, the map, the fluid
     runs), "boundaries" (after the fluid's halo exchange and wall links: the moving links'
@@ -602,7 +632,7 @@ class CouplingPhase(Phase):
 
     name = "coupling"
     columns = ("hydro_force_x", "hydro_force_y", "hydro_force_z")
-    HYDRO = "held"  # "averaged" keeps the last step's force by id on each rank: not rank-invariant
+    HYDRO = "averaged"  # or "held"
     LUBRICATION = True
     REFILL = "equilibrium"  # of the uncovered cells (parlbm.coupling.Coupling; "neq" measured, see the class doc)
     IMPULSE = True  # the covered and uncovered cells' momentum goes to the particle
@@ -611,8 +641,10 @@ class CouplingPhase(Phase):
                   "flags, cells and links are re-derived from it",
         "ghost_ids": "scratch of one step (map -> forces)",
         "rows": "scratch of one step (map -> forces)",
-        "prev": "HYDRO averaged only (not kept: a restart holds the force of its first step)",
+        "prev_ids": "state coupling/last_force (the ids of prev)",
+        "prev": "state coupling/last_force (the last step's momentum exchange of each particle, lattice)",
     }
+    LAST = np.dtype([("id", np.int64), ("x", np.float64, 3), ("f", np.float64, 6)])
     GHOST = np.dtype([("id", np.int64), ("x", np.float64, 3), ("x0", np.float64, 3), ("v", np.float64, 3),
                       ("w", np.float64, 3), ("q", np.float64, 4), ("radius", np.float64), ("shape", np.int64),
                       ("m", np.float64)])
@@ -642,7 +674,7 @@ class CouplingPhase(Phase):
         self.mapped = None
         self.ghost_ids = np.zeros(0, np.int64)
         self.rows = None
-        self.prev = {}
+        self.prev_ids, self.prev = None, None  # the last step's force of the particles on or near this block
         self.substeps = granular_phase.substeps
         # the particles of the initial state on the lattice
         self._map()
@@ -702,6 +734,11 @@ class CouplingPhase(Phase):
         tot = g.mig.return_sums(g.store.id[:n], self.rows[own], terms[own], self.ghost_ids, self.rows[~own] - n,
                                 terms[~own]) if g.mig.links else self._own_sums(terms, self.rows, n)
         force, torque = cp.fixed_value(tot)
+        if self.HYDRO == "averaged":
+            raw = np.hstack([force, torque])
+            used = self._average(g.store.id[:n], raw)
+            self._share(raw)
+            force, torque = used[:, :3], used[:, 3:]
         if self.LUBRICATION:
             lf, lt = cp.lubrication(self.mu, self.walls, mass=self.mapped["m"])
             at = np.empty(n, np.int64)
@@ -709,16 +746,31 @@ class CouplingPhase(Phase):
             force = force + lf[at]
             torque = torque + lt[at]
         force, torque = p.force_si(force), p.torque_si(torque)
-        if self.HYDRO == "averaged":
-            ids = g.store.id[:n]
-            now = (force, torque)
-            old = [self.prev.get(int(i)) for i in ids]
-            f_old = np.array([o[0] if o is not None else f for o, f in zip(old, force)]).reshape(-1, 3)
-            t_old = np.array([o[1] if o is not None else t for o, t in zip(old, torque)]).reshape(-1, 3)
-            self.prev = {int(i): (f, t) for i, f, t in zip(ids, *now)}
-            force, torque = 0.5 * (force + f_old), 0.5 * (torque + t_old)
         g.hydro_force[:] = force
         g.hydro_torque[:] = torque
+
+    def _average(self, ids, raw):
+        """(raw + the last step's raw) / 2 of each owned particle, by id; raw itself at the
+        first step of a run. Local."""
+        if self.prev_ids is None:
+            return raw
+        at = np.minimum(np.searchsorted(self.prev_ids, ids), max(len(self.prev_ids) - 1, 0))
+        if len(ids) and (not len(self.prev_ids) or np.any(self.prev_ids[at] != ids)):
+            raise RuntimeError("coupling: a particle's force of the last step is missing on its new owner")
+        return 0.5 * (raw + self.prev[at]) if len(ids) else raw
+
+    def _share(self, raw):
+        """Keep this step's raw force of the owned particles and, by a ghost exchange, of the
+        neighbours' particles near this block: a particle that moves to this block during the
+        DEM steps finds its last force here. Collective."""
+        g = self.granular
+        s, n = g.store, g.store.n
+        rec = np.empty(n, self.LAST)
+        rec["id"], rec["x"], rec["f"] = s.id[:n], s.x[:n], raw
+        ghosts = g.mig.ghosts(s.x[:n], self.width, lambda rows: rec[rows]) if g.mig.links else rec[:0]
+        both = np.concatenate([rec, ghosts])
+        ids, first = np.unique(both["id"], return_index=True)  # copies of one id hold the same bits
+        self.prev_ids, self.prev = ids, both["f"][first]
 
     @staticmethod
     def _own_sums(terms, rows, n):
@@ -738,9 +790,22 @@ class CouplingPhase(Phase):
         """The particles as the last map took them (owned rows; lattice units): the flags,
         cells and links of the step are re-derived from them on restart (the DEM has moved the
         particles on since)."""
-        m, n = self.mapped, self.granular.store.n
-        own = self.rows < n
-        return {"coupling/mapped": ("particles", {k: np.ascontiguousarray(v[own]) for k, v in m.items()})}
+        m, s = self.mapped, self.granular.store
+        own = self.rows < s.n
+        st = {"coupling/mapped": ("particles", {k: np.ascontiguousarray(v[own]) for k, v in m.items()})}
+        if self.HYDRO == "averaged":  # the owned particles' (a book: every rank reads them all)
+            ids = s.id[:s.n]
+            if self.prev_ids is None:
+                last = np.zeros((0, 6))
+                ids = ids[:0]
+            else:
+                at = np.minimum(np.searchsorted(self.prev_ids, ids), max(len(self.prev_ids) - 1, 0))
+                keep = self.prev_ids[at] == ids if len(self.prev_ids) else np.zeros(len(ids), bool)
+                ids, last = ids[keep], self.prev[at[keep]]
+            st["coupling/last_force"] = ("particles", {"id": np.ascontiguousarray(ids),
+                                                       "force": np.ascontiguousarray(last[:, :3]),
+                                                       "torque": np.ascontiguousarray(last[:, 3:])})
+        return st
 
     def load_state(self, state):
         """Clear the particle cells, then map the particles of the checkpoint (every rank reads
@@ -760,6 +825,13 @@ class CouplingPhase(Phase):
         own = (at < s.n) & (ids[np.argsort(ids)][np.minimum(at, max(s.n - 1, 0))] == rows["id"]) if s.n else at < 0
         self.rows = np.where(own, np.argsort(ids)[np.minimum(at, max(s.n - 1, 0))] if s.n else 0,
                              s.n + np.arange(len(own)))
+        if self.HYDRO == "averaged":
+            last = state["coupling/last_force"][1]
+            ids = np.asarray(last["id"], np.int64)
+            order = np.argsort(ids, kind="stable")
+            f = np.hstack([np.asarray(last["force"]).reshape(-1, 3), np.asarray(last["torque"]).reshape(-1, 3)])
+            # none: checkpointed before the first step (or no particles)
+            self.prev_ids, self.prev = (ids[order], f[order]) if len(ids) else (None, None)
 
     def restored(self):
         """After the fluid's halo exchange and wall links: the moving links. Collective."""

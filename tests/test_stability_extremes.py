@@ -203,7 +203,8 @@ def test_bingham_channel_mostly_plug(tau_max, low, high):
     fluid of nu = (tau_max - 1/2)/3, so its velocity excess is about (nu_p / nu_max) (y0 /
     (h - y0))^2 of the plug speed. Stable either way; with the default tau_max = 5 the profile
     is 63% off the analytic Bingham profile (REFERENCES; series.csv reports tau_clipped_fraction
-    0.83, check does not warn), with tau_max = 500 it is within 2.6% (measured)."""
+    0.83 and the run warns at its first series row), with tau_max = 500 it is within 2.6%
+    (measured) and the run does not warn."""
     y0_frac = 0.75
     H, nu_p, G = 24, 0.1, 3.5e-5
     h = H / 2
@@ -223,6 +224,11 @@ def test_bingham_channel_mostly_plug(tau_max, low, high):
     err = np.abs(u - exact).max() / exact.max()
     assert low <= err < high, err
     assert run.clipped_fraction() >= 0.75
+    run.diagnostics()  # a series row: the run warns when the plug is too soft to be accurate
+    warned = run.fluid_phase.clipping_warning
+    assert (warned is not None) == (tau_max < 100), warned
+    if warned:
+        assert "raise fluid.tau_max" in warned
 
 
 # -- DEM stiffness over three decades ---------------------------------------------------------
