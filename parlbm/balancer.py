@@ -14,7 +14,8 @@ and step (stream-collide), interface 100 ns (exchange, reconstruction, conversio
 
 The measure is the series column's: each rank's wall time in its steps, the time in halo
 exchanges left out (Run.compute_seconds). The first interval of a run (its first step loads
-or compiles the kernels) is not fitted, and the first step after a re-split is not counted.
+or compiles the kernels) is not fitted, and the first two steps after a re-split (the same for
+the new block shapes) are not counted.
 
 Before the cuts are computed, the plane costs of each slab are scaled so that the slab's
 predicted cost is its measured cost (Balancer._corrected): the fit sets how the cost is spread
@@ -112,6 +113,16 @@ class Balancer:
         local[:, 5] = B.item_plane_counts(self._positions(), 0.0, run.scene.domain.dx, axis, n)
         return self.model.costs(B.global_plane_counts(run.comm, local))
 
+    def _cold_shape(self):
+        """This rank's block shape ("nx x ny x nz") if its generated kernels are not in numba's
+        disk cache yet (the next steps compile them), else None."""
+        from parlbm.kernels.codegen import on_disk
+
+        generated = [k for ph in self.run.phases for k in ph.kernels()[0]]
+        if all(on_disk(k) for k in generated):
+            return None
+        return " x ".join(str(int(n)) for n in self.run.sub.shape)
+
     def _corrected(self, costs, axis, per_step):
         """Plane costs along `axis` scaled, slab by slab of the current cuts, so that each
         slab's predicted cost is its measured one (`per_step`: seconds per step of each rank):
@@ -155,12 +166,13 @@ class Balancer:
         self.checks += 1
         measured = B.imbalance(S)
         if self.history and "first_step_seconds" not in self.history[-1]:
-            # the first step on the new blocks loads (or compiles) their kernels
+            # the first steps on the new blocks load (or compile) their kernels
             first = comm.allreduce(run.first_step_seconds, op=_max())
             self.history[-1]["first_step_seconds"] = first
             self.first_step_seconds += first
             if self.verbose:
-                print(f"first step after the re-split at step {self.history[-1]['step']}: {first:.2f} s "
+                print(f"first {run.EXCLUDED_AFTER_RESPLIT} steps after the re-split at step "
+                      f"{self.history[-1]['step']}: {first:.2f} s "
                       "(kernels of the new block shapes loaded or compiled)", flush=True)
         usable = steps > 0 and not self._warmup
         if usable:
@@ -194,6 +206,7 @@ class Balancer:
             return None
         secs = run.resplit(new)
         self.seconds += secs
+        cold = comm.allgather(self._cold_shape())
         self._mark()
         entry = {"step": int(step), "time": run.sim.time, "old_cuts": [list(c) for c in old],
                  "new_cuts": [list(c) for c in new], "measured_imbalance": measured,
@@ -206,6 +219,10 @@ class Balancer:
             print(f"re-split at step {step}: {bounds}; imbalance measured {measured:.3f}, predicted "
                   f"{pred_old:.3f} -> {pred_new:.3f}; {secs:.2f} s; cost model {self.model.describe()}",
                   flush=True)
+            shapes = sorted({c for c in cold if c})
+            if shapes:
+                print(f"compiling the kernels of block {', '.join(shapes)} (first run of this block shape) ...",
+                      flush=True)
         info = getattr(run, "_run_info", None)
         if info is not None and run.out_dir is not None:
             from parlbm import output

@@ -98,26 +98,30 @@ class Run:
 
     def _advance(self):
         """One step; `compute_seconds` books this rank's work, the time in halo exchanges
-        (waiting for the neighbours) left out. The first step after a re-split (which loads
-        or compiles the kernels of the new block shape) is booked in `resplit_seconds`
+        (waiting for the neighbours) left out. The first steps after a re-split (which load
+        or compile the kernels of the new block shape) are booked in `resplit_seconds`
         instead, and counted in `excluded_steps`."""
         t, ex = _time.perf_counter(), self.timestep.exchange_seconds
         self.timestep.advance()
         if self._exclude_next:
-            self._exclude_next = False
-            self.first_step_seconds = _time.perf_counter() - t
-            self.resplit_seconds += self.first_step_seconds
+            self._exclude_next -= 1
+            self.first_step_seconds += _time.perf_counter() - t
+            self.resplit_seconds += _time.perf_counter() - t
             self.excluded_steps += 1
             return
         self.compute_seconds += _time.perf_counter() - t - (self.timestep.exchange_seconds - ex)
 
     # -- re-split (parlbm.balancer) ------------------------------------------------------
-    _exclude_next = False   # the next step is the first after a re-split
-    resplit_seconds = 0.0   # wall seconds of the re-splits on this rank (first steps after them included)
-    excluded_steps = 0      # steps left out of compute_seconds (the first after each re-split)
-    first_step_seconds = 0.0  # wall seconds of the first step after the last re-split
+    # The first two steps after a re-split run the two generated stream-collide kernels (one
+    # per population copy) of the new block shape for the first time: numba loads them from
+    # its disk cache or compiles them (seconds). They are left out of the work.
+    EXCLUDED_AFTER_RESPLIT = 2
+    _exclude_next = 0       # steps still to leave out of compute_seconds
+    resplit_seconds = 0.0   # wall seconds of the re-splits on this rank (the steps left out included)
+    excluded_steps = 0      # steps left out of compute_seconds
+    first_step_seconds = 0.0  # wall seconds of the steps left out after the last re-split
     rebalance_count = 0     # re-splits done
-    CHECKPOINT_COVERAGE = {"_exclude_next": "timing only (a re-split's first step)",
+    CHECKPOINT_COVERAGE = {"_exclude_next": "timing only (the first steps after a re-split)",
                            "resplit_seconds": "timing only", "excluded_steps": "timing only",
                            "first_step_seconds": "timing only",
                            "rebalance_count": "bookkeeping of this process (series column)"}
@@ -151,7 +155,8 @@ class Run:
         self.restored()
         if self.fluid is not None:
             self.active_cells = int(comm.allreduce(self._active_cells()))
-        self._exclude_next = True
+        self._exclude_next = self.EXCLUDED_AFTER_RESPLIT
+        self.first_step_seconds = 0.0
         self.rebalance_count += 1
         seconds = _time.perf_counter() - t0
         self.resplit_seconds += seconds
