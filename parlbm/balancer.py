@@ -17,9 +17,9 @@ exchanges left out (Run.compute_seconds). The first interval of a run (its first
 or compiles the kernels) is not fitted, and the first two steps after a re-split (the same for
 the new block shapes) are not counted.
 
-Before the cuts are computed, the plane costs of each slab are scaled so that the slab's
-predicted cost is its measured cost (Balancer._corrected): the fit sets how the cost is spread
-over the planes, the measurement how much each slab really costs.
+Before the cuts are computed, the plane costs of each slab are scaled towards its measured
+cost (Balancer._corrected, half-way in the logarithm): the fit sets how the cost is spread
+over the planes, the measurement corrects how much each slab costs.
 
 Collective: maybe_rebalance must be called on every rank at the same step (a Simulation
 callback on a step schedule).
@@ -127,8 +127,8 @@ class Balancer:
         """Plane costs along `axis` scaled, slab by slab of the current cuts, so that each
         slab's predicted cost is its measured one (`per_step`: seconds per step of each rank):
         what the fitted weights miss (a kind of cell that costs more in one place than in
-        another, cache effects) is then corrected by the measurement itself. Factors are kept
-        within [1/4, 4]."""
+        another, cache effects) is then corrected by the measurement itself, by half (the square
+        root of measured / predicted, kept within [1/4, 4])."""
         grid = self.run.grid
         p = grid.dims[axis]
         others = grid.size // p
@@ -137,7 +137,9 @@ class Balancer:
         meas = np.array([per_step[slab == c].mean() for c in range(p)]) - self.model.overhead
         factor = np.ones(p)
         ok = pred > 0
-        factor[ok] = np.clip(np.maximum(meas[ok], 0.0) / pred[ok], 0.25, 4.0)
+        # half the correction (a geometric mean of model and measurement): one interval's
+        # measurement is noisy, and the full correction made the cuts swing back and forth
+        factor[ok] = np.sqrt(np.clip(np.maximum(meas[ok], 0.0) / pred[ok], 1 / 16, 16.0))
         planes = np.repeat(np.arange(p), np.diff(grid.cuts[axis]))
         return costs * factor[planes]
 

@@ -97,11 +97,11 @@ class Run:
         self.timestep = phases.TimeStep(self.phases, laps)
 
     def _advance(self):
-        """One step; `compute_seconds` books this rank's work, the time in halo exchanges
-        (waiting for the neighbours) left out. The first steps after a re-split (which load
+        """One step; `compute_seconds` books this rank's work, the time in halo exchanges and
+        the DEM's particle exchanges (waiting for the neighbours) left out. The first steps after a re-split (which load
         or compile the kernels of the new block shape) are booked in `resplit_seconds`
         instead, and counted in `excluded_steps`."""
-        t, ex = _time.perf_counter(), self.timestep.exchange_seconds
+        t, ex, dem = _time.perf_counter(), self.timestep.exchange_seconds, self._dem_communication()
         self.timestep.advance()
         if self._exclude_next:
             self._exclude_next -= 1
@@ -109,7 +109,14 @@ class Run:
             self.resplit_seconds += _time.perf_counter() - t
             self.excluded_steps += 1
             return
-        self.compute_seconds += _time.perf_counter() - t - (self.timestep.exchange_seconds - ex)
+        self.compute_seconds += (_time.perf_counter() - t - (self.timestep.exchange_seconds - ex)
+                                 - (self._dem_communication() - dem))
+
+    def _dem_communication(self):
+        """Seconds the DEM spent in its particle exchanges (migration and ghosts: mostly waiting
+        for the neighbours when the load is uneven), left out of the work like the halo
+        exchanges."""
+        return self.granular.timers["communication"] if self.granular is not None else 0.0
 
     # -- re-split (parlbm.balancer) ------------------------------------------------------
     # The first two steps after a re-split run the two generated stream-collide kernels (one

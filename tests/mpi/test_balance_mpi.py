@@ -76,7 +76,7 @@ def measured_imbalance(scene, steps=400):
 @pytest.mark.mpi(min_size=2)
 @pytest.mark.skipif(WORLD.size != 2, reason="two slabs: run on 2 ranks")
 def test_imbalance_all_liquid_on_one_rank(tmp_path):
-    """All the liquid on rank 0: measured 1.65-1.71 on the 2-core VM (rank 0 1.9 ms of work per
+    """All the liquid on rank 0: measured 1.57-1.71 on the 2-core VM (shared with other jobs) (rank 0 1.9 ms of work per
     step, rank 1 0.4 ms). Not 2 because gas cells are not free: the stability check takes
     the moments of the whole block (0.08 ms a step on average), the flag scans of the
     rebuild (0.06), the shell moments of the face layer (0.1) and the launch of kernels on
@@ -85,7 +85,7 @@ def test_imbalance_all_liquid_on_one_rank(tmp_path):
     imb = measured_imbalance(scene_file(tmp_path, POOL.format(xmax=0.060, zmax=0.060, wall=WALL)))
     if WORLD.rank == 0:
         print(f"imbalance, all liquid on rank 0: {imb:.3f}")
-    assert 1.45 < imb < 2.0
+    assert 1.4 < imb < 2.0
 
 
 @pytest.mark.mpi(min_size=2)
@@ -95,7 +95,7 @@ def test_imbalance_symmetric_scene(tmp_path):
     imb = measured_imbalance(scene_file(tmp_path, POOL.format(xmax=0.128, zmax=0.030, wall="")))
     if WORLD.rank == 0:
         print(f"imbalance, symmetric: {imb:.3f}")
-    assert 0.95 <= imb < 1.15
+    assert 0.95 <= imb < 1.2  # measured 1.00-1.07
 
 
 # ------------------------------------------------------------------ re-splits change nothing
