@@ -123,8 +123,8 @@ class Coupling:
         self.imp_force = np.zeros((n, 3))
         self.imp_torque = np.zeros((n, 3))
         # the same in fixed point (kernels.coupling._acc_add): rank-invariant sums
-        self.acc_link = np.zeros((n, 12), dtype=np.int64)
-        self.acc_imp = np.zeros((n, 12), dtype=np.int64)
+        self.acc_link = np.zeros((n, 2 * kc.NC), dtype=np.int64)
+        self.acc_imp = np.zeros((n, 2 * kc.NC), dtype=np.int64)
 
     def components(self, positions, orientations, shape_ids, radii):
         """World centres (m, 3), radii (m,) and parent index (m,) of the particles' component
@@ -290,27 +290,43 @@ class Coupling:
         """(force, torque), (n, 3) each: the hydrodynamic force and torque (about the centre) on
         each particle row of the last map, from this rank's links as the last fill found them
         (and, with `impulse`, the momentum of the cells the last map covered and uncovered),
-        lattice units (momentum per step). Ghost rows hold this rank's part for the owner
-        (Migrator.return_sums). Local."""
-        if self.impulse:
-            return self.force + self.imp_force, self.torque + self.imp_torque
-        return self.force.copy(), self.torque.copy()
+        lattice units (momentum per step), with the contact patches at the particle's mean
+        link pressure (corrected). Ghost rows hold this rank's part for the owner; a run sums
+        forces_fixed over the ranks instead (parlbm.phases.CouplingPhase). Local."""
+        return self.corrected(self.fixed_value(self.forces_fixed()))
 
     def forces_fixed(self):
-        """The terms of forces() in fixed point: (n, 12) int64, columns 0-5 the high parts and
-        6-11 the low parts of force (x, y, z) and torque (x, y, z), so that the value is
-        hi 2^(26 - FORCE_EXP) + lo 2^-FORCE_EXP (fixed_value). Sums of these over ranks are exact
-        (Migrator.return_sums with them as integer-valued floats): the same bits on any
-        decomposition. Local."""
+        """The sums of fill_and_force's components (kernels.coupling.fill_and_force) in fixed
+        point, the covered and uncovered cells' momentum added (with `impulse`): (n, 2 NC)
+        int64, the high parts then the low parts, so that a value is hi 2^(26 - FORCE_EXP) +
+        lo 2^-FORCE_EXP (fixed_value). Sums of these over ranks are exact (Migrator.return_sums
+        with them as integer-valued floats): the same bits on any decomposition. Local."""
         return self.acc_link + self.acc_imp if self.impulse else self.acc_link.copy()
 
     @staticmethod
     def fixed_value(acc):
-        """(force, torque), (n, 3) each, of fixed-point sums acc (n, 12) (forces_fixed)."""
+        """The NC sums, (n, NC), of fixed-point sums acc (n, 2 NC) (forces_fixed)."""
         acc = np.asarray(acc)
-        v = np.ldexp(acc[:, :6].astype(np.float64), 26 - kc.FORCE_EXP) + np.ldexp(acc[:, 6:].astype(np.float64),
-                                                                                   -kc.FORCE_EXP)
-        return v[:, :3], v[:, 3:]
+        nc = kc.NC
+        return np.ldexp(acc[:, :nc].astype(np.float64), 26 - kc.FORCE_EXP) + np.ldexp(acc[:, nc:].astype(np.float64),
+                                                                                      -kc.FORCE_EXP)
+
+    @staticmethod
+    def corrected(v):
+        """(force, torque), (n, 3) each, from the sums v (n, NC) of a particle's links over all
+        ranks (fixed_value). The momentum exchange carries the fluid's absolute pressure rho / 3
+        on every link; over a closed surface it cancels, but a particle touching a wall or
+        another particle has no links on the contact patch and would be pressed onto it by
+        rho / 3 times the patch (a sphere settling onto the floor of its tank felt 160 times
+        its weight). The patch gets the particle's mean link pressure instead: force - 2
+        rho_m sum w_q c_qb, torque - 2 rho_m sum w_q r x c_qb, rho_m = sum (f_in + f_out) / 2 /
+        sum w_q. Nothing changes for a particle with its whole surface in the fluid: the force
+        sum is exactly zero in fixed point, the torque sum to round-off (the lever arms of
+        neighbouring cells are rounded apart)."""
+        v = np.asarray(v)
+        w = v[:, 13]
+        rho_m = np.divide(v[:, 12], w, out=np.zeros_like(w), where=w > 0)[:, None]
+        return v[:, 0:3] - 2.0 * rho_m * v[:, 6:9], v[:, 3:6] - 2.0 * rho_m * v[:, 9:12]
 
     def link_forces(self):
         """The links' force and torque recomputed from copy `parity` (kernels.link_forces), e.g.

@@ -733,7 +733,7 @@ class CouplingPhase(Phase):
         own = self.rows < n
         tot = g.mig.return_sums(g.store.id[:n], self.rows[own], terms[own], self.ghost_ids, self.rows[~own] - n,
                                 terms[~own]) if g.mig.links else self._own_sums(terms, self.rows, n)
-        force, torque = cp.fixed_value(tot)
+        force, torque = cp.corrected(cp.fixed_value(tot))
         if self.HYDRO == "averaged":
             raw = np.hstack([force, torque])
             used = self._average(g.store.id[:n], raw)

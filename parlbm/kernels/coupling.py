@@ -283,16 +283,19 @@ def _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque):
 FORCE_EXP = 54
 
 
+NC = 14  # fixed-point components per particle (see fill_and_force)
+
+
 @numba.njit(inline="always")
 def _acc_add(acc, p, k, v):
-    """Add v to the fixed-point sum k (0-2 force, 3-5 torque) of particle p: acc[p, k] takes
-    the high part (units of 2^(26 - FORCE_EXP)) and acc[p, 6 + k] the low part (units of
-    2^-FORCE_EXP, 0 <= low < 2^26) of v rounded to 2^-FORCE_EXP. Integer sums are exact in any
-    order: a particle's sum over the links of all ranks does not depend on the decomposition
-    (Coupling.forces_fixed, Migrator.return_sums)."""
+    """Add v to the fixed-point sum k of particle p (components: fill_and_force): acc[p, k]
+    takes the high part (units of 2^(26 - FORCE_EXP)) and acc[p, NC + k] the low part (units
+    of 2^-FORCE_EXP, 0 <= low < 2^26) of v rounded to 2^-FORCE_EXP. Integer sums are exact in
+    any order: a particle's sum over the links of all ranks does not depend on the
+    decomposition (Coupling.forces_fixed, Migrator.return_sums)."""
     h, low = _q(v)
     acc[p, k] += h
-    acc[p, 6 + k] += low
+    acc[p, NC + k] += low
 
 
 @numba.njit(inline="always")
@@ -317,6 +320,13 @@ def _q(v):
     return h, iv - (h << 26)
 
 
+@numba.njit(inline="always")
+def _loc_add(loc, k, v):
+    h, low = _q(v)
+    loc[k] += h
+    loc[NC + k] += low
+
+
 @numba.njit(cache=True)
 def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, rho_w, galilean,
                    force, torque, acc):
@@ -328,21 +338,29 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
     ranks does not depend on the decomposition). The two cache lines of the link PREFETCH
     ahead are asked for (kernels.prefetch).
 
-    acc (n, 12) int64, zeroed first: each link's force and torque in fixed point (_acc_add),
-    summed in registers while consecutive links belong to one particle (links come by
-    direction, then by cell in particle order). force and torque (n, 3) get the value of acc
-    (the link_forces sums to the fixed-point rounding, about 1e-15 per link)."""
+    acc (n, 2 NC) int64, zeroed first: per particle, in fixed point (_acc_add), the sums over
+    its links of
+      0-2   the momentum exchange dF (link_forces),
+      3-5   its torque r x dF,
+      6-8   w_q c_qb,
+      9-11  w_q r x c_qb,
+      12    (f_in + f_out) / 2,
+      13    w_q,
+    summed in a local buffer while consecutive links belong to one particle (links come by
+    direction, then by cell in particle order). Over a particle's whole surface the sums 6-11
+    are zero (a discrete closed surface); where it touches a wall or another particle they
+    are not, and dF carries the absolute pressure rho / 3 on the other faces only
+    (Coupling.corrected). force and torque (n, 3) get the sums 0-5."""
     nx, ny = shape[0], shape[1]
     sy = nx
     sz = nx * ny
     acc[:] = 0
+    loc = np.zeros(2 * NC, np.int64)
     dm = 0.0
     hi = np.int64(0)
     lo = np.int64(0)
     scale = 2.0 ** MASS_EXP
     cur = -1
-    h0 = h1 = h2 = h3 = h4 = h5 = np.int64(0)
-    l0 = l1 = l2 = l3 = l4 = l5 = np.int64(0)
     for l in range(n_links):
         if l + PREFETCH < n_links:
             xa = link_x[l + PREFETCH]
@@ -354,21 +372,10 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
         if p != cur:
             if cur >= 0:
-                acc[cur, 0] += h0
-                acc[cur, 1] += h1
-                acc[cur, 2] += h2
-                acc[cur, 3] += h3
-                acc[cur, 4] += h4
-                acc[cur, 5] += h5
-                acc[cur, 6] += l0
-                acc[cur, 7] += l1
-                acc[cur, 8] += l2
-                acc[cur, 9] += l3
-                acc[cur, 10] += l4
-                acc[cur, 11] += l5
+                for k in range(2 * NC):
+                    acc[cur, k] += loc[k]
+                    loc[k] = 0
             cur = p
-            h0 = h1 = h2 = h3 = h4 = h5 = np.int64(0)
-            l0 = l1 = l2 = l3 = l4 = l5 = np.int64(0)
         cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
         fin = F[base + _OPP[q] * G + x]
         fout = fin + 6.0 * _W[q] * rho_w * cu
@@ -380,43 +387,34 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         hi += h
         lo += v - (h << 26)
         fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean)
-        a, b = _q(fx)
-        h0 += a
-        l0 += b
-        a, b = _q(fy)
-        h1 += a
-        l1 += b
-        a, b = _q(fz)
-        h2 += a
-        l2 += b
-        a, b = _q(ry * fz - rz * fy)
-        h3 += a
-        l3 += b
-        a, b = _q(rz * fx - rx * fz)
-        h4 += a
-        l4 += b
-        a, b = _q(rx * fy - ry * fx)
-        h5 += a
-        l5 += b
+        _loc_add(loc, 0, fx)
+        _loc_add(loc, 1, fy)
+        _loc_add(loc, 2, fz)
+        _loc_add(loc, 3, ry * fz - rz * fy)
+        _loc_add(loc, 4, rz * fx - rx * fz)
+        _loc_add(loc, 5, rx * fy - ry * fx)
+        qb = _OPP[q]
+        w = _W[q]
+        cx = w * _C[qb, 0]
+        cy = w * _C[qb, 1]
+        cz = w * _C[qb, 2]
+        _loc_add(loc, 6, cx)
+        _loc_add(loc, 7, cy)
+        _loc_add(loc, 8, cz)
+        _loc_add(loc, 9, ry * cz - rz * cy)
+        _loc_add(loc, 10, rz * cx - rx * cz)
+        _loc_add(loc, 11, rx * cy - ry * cx)
+        _loc_add(loc, 12, 0.5 * (fin + fout))
+        _loc_add(loc, 13, w)
     if cur >= 0:
-        acc[cur, 0] += h0
-        acc[cur, 1] += h1
-        acc[cur, 2] += h2
-        acc[cur, 3] += h3
-        acc[cur, 4] += h4
-        acc[cur, 5] += h5
-        acc[cur, 6] += l0
-        acc[cur, 7] += l1
-        acc[cur, 8] += l2
-        acc[cur, 9] += l3
-        acc[cur, 10] += l4
-        acc[cur, 11] += l5
+        for k in range(2 * NC):
+            acc[cur, k] += loc[k]
     hs = 2.0 ** (26 - FORCE_EXP)
     ls = 2.0 ** -FORCE_EXP
     for p in range(force.shape[0]):
         for k in range(3):
-            force[p, k] = acc[p, k] * hs + acc[p, 6 + k] * ls
-            torque[p, k] = acc[p, 3 + k] * hs + acc[p, 9 + k] * ls
+            force[p, k] = acc[p, k] * hs + acc[p, NC + k] * ls
+            torque[p, k] = acc[p, 3 + k] * hs + acc[p, NC + 3 + k] * ls
     return dm, hi, lo
 
 
@@ -427,7 +425,7 @@ def covered_transfer(F, base, G, shape, lo, period, cells, cell_p, n, px, mass, 
     added to impulse[cell_p[t]] (and (x - X) x that to impulse_torque). Interior cells only
     (a ghost cell is its owner's: mass 0, no momentum). Reads F copy `base` before the slots
     of the new links are filled. impulse and impulse_torque are not zeroed here; nor is acc
-    (n, 12), which gets the same terms in fixed point (_acc_add)."""
+    (n, 2 NC), which gets the same terms in fixed point (_acc_add, components 0-5)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     for t in range(n):
         x = cells[t]

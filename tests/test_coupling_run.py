@@ -1,0 +1,161 @@
+"""Coupled runs through parlbm.runner.Run (parlbm.phases.CouplingPhase), serial: what the
+coupling phase does with a scene's [fluid] and [particles].
+
+Measured (held = this step's momentum exchange over the DEM sub-steps, averaged = the mean
+of this step's and the last step's; CouplingPhase.HYDRO):
+- settling sphere in its tank (jobs/scenes/settling_sphere.toml, 3000 steps, mean and
+  fluctuation over the last 1500): held -7.6219 mm/s, 4.39%; averaged -7.6218 mm/s, 4.39%
+  (the fluctuation comes from the cells the sphere crosses: the same with the non-equilibrium
+  refill, -7.6220 mm/s, or without the covered cells' momentum, -7.6194 mm/s);
+- a sphere of twice the liquid's density moving at 0.015 (lattice) into a liquid at rest,
+  tau 0.515: held, the force alternates in sign and grows (blown up at step 58); averaged,
+  it slows down smoothly (also at tau 0.503). Hence the default "averaged".
+- a neutrally buoyant sphere (d = 8) centred in a Couette flow (walls 32 cells apart, periodic
+  24 x 24): rotation 0.9813 of half the shear rate (the walls at 4 diameters and the images
+  at 3 diameters slow it down).
+"""
+import os
+import tempfile
+
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from parlbm import phases
+from parlbm.errors import InstabilityError, UserError
+from parlbm.runner import Run
+from parlbm.scene import load_scene
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+MATERIAL = """
+[particles]
+[[particles.material]]
+name = "grain"
+density = {density}
+young_modulus = 1.0e6
+poisson_ratio = 0.3
+restitution = 0.3
+friction = 0.3
+"""
+
+SHEAR = """
+name = "shear_rotation"
+[domain]
+size = [0.024, 0.024, 0.032]
+dx = 0.001
+periodic = [true, true, false]
+gravity = [0.0, 0.0, 0.0]
+[time]
+end = 2.0
+dt = 1.0e-3
+characteristic_velocity = 0.01
+[boundary]
+z_min = { type = "velocity", value = [-0.01, 0.0, 0.0] }
+z_max = { type = "velocity", value = [0.01, 0.0, 0.0] }
+[fluid]
+density = 1000.0
+viscosity = 0.33333333333333333
+""" + MATERIAL.format(density=1000.0) + """
+[[particles.particle]]
+position = [0.012, 0.012, 0.016]
+diameter = 0.008
+material = "grain"
+"""
+
+LAUNCH = """
+name = "launch"
+[domain]
+size = [0.032, 0.032, 0.032]
+dx = 0.001
+periodic = [true, true, false]
+gravity = [0.0, 0.0, 0.0]
+[time]
+end = 0.03
+dt = 1.0e-4
+characteristic_velocity = 0.2
+[boundary]
+z_min = "no_slip"
+z_max = "no_slip"
+[fluid]
+density = 1000.0
+viscosity = 0.05
+""" + MATERIAL.format(density=2000.0) + """
+[[particles.particle]]
+position = [0.016, 0.016, 0.016]
+velocity = [0.15, 0.0, 0.0]
+diameter = 0.008
+material = "grain"
+"""
+
+
+def scene_file(text, name):
+    d = tempfile.mkdtemp(prefix="parlbm-coupling-")
+    path = os.path.join(d, name + ".toml")
+    with open(path, "w") as fh:
+        fh.write(text)
+    return path
+
+
+def make(path, sets=()):
+    return Run(load_scene(path, list(sets)), MPI.COMM_SELF, None, progress=False)
+
+
+def test_free_surface_with_particles_is_refused():
+    particles = ('particles={material=[{name="g", density=2000.0, young_modulus=1e6, poisson_ratio=0.3, '
+                 'restitution=0.3, friction=0.3}], particle=[{position=[0.05, 0.004, 0.05], diameter=0.006, '
+                 'material="g"}]}')
+    scene = load_scene(os.path.join(REPO, "jobs", "scenes", "dam_break.toml"), [particles])
+    refusal = phases.unsupported(scene)
+    assert isinstance(refusal, UserError) and "free-surface" in str(refusal)
+    with pytest.raises(UserError, match="free-surface"):
+        Run(scene, MPI.COMM_SELF, None, progress=False)
+
+
+def test_coupled_run_parts():
+    """The phase's pieces, columns and snapshot arrays; particle cells in the flag field."""
+    run = make(os.path.join(REPO, "jobs", "scenes", "settling_sphere.toml"))
+    names = run.timestep.names()
+    assert names.index("coupling: map") < names.index("fluid: halo exchange, wall links") \
+        < names.index("coupling: moving links") < names.index("coupling: force sums, lubrication")
+    assert {"hydro_force_x", "hydro_force_y", "hydro_force_z"} <= set(run.series_columns())
+    run.run(20)
+    assert (run.fields(("flag",))["flag"] == 4).sum() > 800  # the sphere: 905 cells
+    row = run.diagnostics()
+    g = run.granular
+    weight = g.store.m[0] * 9.81
+    # buoyancy (from the pressure on the links) and the drag: upwards, less than the weight
+    assert 0.8 * weight < row["hydro_force_z"] < weight
+    assert row["hydro_force_z"] == pytest.approx(g.hydro_force[0, 2], rel=1e-12)  # an exact sum (fixed point)
+    parts, _ = run.phases[-2].particles()
+    assert {"hydro_force", "hydro_torque"} <= set(parts)
+
+
+def test_shear_flow_rotation_half_the_shear_rate():
+    run = make(scene_file(SHEAR, "shear_rotation")).run(1500)
+    w = run.granular.store.w[0]
+    half_rate = 0.01 / 0.032  # (2 U / H) / 2
+    assert abs(w[1] / half_rate - 1) < 0.03, w   # measured -1.87%
+    assert abs(w[0]) < 1e-6 * half_rate and abs(w[2]) < 1e-6 * half_rate
+
+
+def launch_speeds(mode, steps):
+    old = phases.CouplingPhase.HYDRO
+    phases.CouplingPhase.HYDRO = mode
+    try:
+        run = make(scene_file(LAUNCH, "launch"))
+        v = []
+        for _ in range(steps):
+            run.run(1)
+            v.append(run.granular.store.v[0, 0])
+        return np.array(v)
+    finally:
+        phases.CouplingPhase.HYDRO = old
+
+
+def test_averaged_force_is_stable_at_low_viscosity():
+    v = launch_speeds("averaged", 200)
+    assert np.all(np.isfinite(v)) and 0.05 < v[-1] < 0.15
+    assert np.all(np.abs(np.diff(v[20:])) < 0.01)  # no alternating force
+    with pytest.raises(InstabilityError):
+        launch_speeds("held", 200)
