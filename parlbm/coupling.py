@@ -255,22 +255,27 @@ class Coupling:
         same = (n_cov + n_unc == 0 and self._surf_prev is not None and self._surf_prev.size == self.n_surf
                 and np.array_equal(self._surf_prev, self.surf[:self.n_surf]))
         if not same:
-            m = self._build_links()
-            if m > self.link_x.shape[0]:
-                self._alloc_links(max(m, 2 * self.link_x.shape[0]))
-                m = self._build_links()
-            self.n_links = m
+            self.n_links = self._build_links()
             self._surf_prev = self.surf[:self.n_surf].copy()
         return n_cov + n_unc > 0
 
-    def _alloc_links(self, cap):
+    def _alloc_links(self, cap, mcap=64):
         self.link_x = np.zeros(cap, dtype=np.int64)
         self.link_q = np.zeros(cap, dtype=np.int8)
         self.link_t = np.zeros(cap, dtype=np.int32)
+        self.miss_t = np.zeros(mcap, dtype=np.int32)  # the missing faces (kernels.coupling.build_links)
+        self.miss_q = np.zeros(mcap, dtype=np.int8)
+        self.n_miss = 0
 
     def _build_links(self):
-        return kc.build_links(self.surf, self.surf_ijk, self.n_surf, self.flag_flat, self.dims, self.link_x,
-                              self.link_q, self.link_t)
+        m, nm = kc.build_links(self.surf, self.surf_ijk, self.n_surf, self.flag_flat, self.pid, self.dims,
+                               self.link_x, self.link_q, self.link_t, self.miss_t, self.miss_q)
+        if m > self.link_x.shape[0] or nm > self.miss_t.shape[0]:
+            self._alloc_links(max(m, 2 * self.link_x.shape[0]), max(nm, 2 * self.miss_t.shape[0]))
+            m, nm = kc.build_links(self.surf, self.surf_ijk, self.n_surf, self.flag_flat, self.pid, self.dims,
+                                   self.link_x, self.link_q, self.link_t, self.miss_t, self.miss_q)
+        self.n_miss = nm
+        return m
 
     def _link_args(self):
         return (self.link_x, self.link_q, self.link_t, self.n_links, self.surf, self.surf_r, self.pid, self.pv,
@@ -283,6 +288,7 @@ class Coupling:
         fl = self.fluid
         dm, hi, lo = kc.fill_and_force(fl.F, fl.parity * Q * self.G, self.G, self.dims, *self._link_args(),
                                        self.rho_wall, self.galilean, self.force, self.torque, self.acc_link)
+        kc.missing_faces(self.miss_t, self.miss_q, self.n_miss, self.surf, self.surf_r, self.pid, self.acc_link)
         self.book_links += dm
         self.book_links_fixed += (int(hi) << 26) + int(lo)
 

@@ -148,39 +148,86 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
 
 
 @numba.njit(cache=True)
-def build_links(cells, cell_ijk, n_cells, flag, shape, link_x, link_q, link_t):
+def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link_t, miss_t, miss_q):
     """Moving bounce-back links: for each direction q and particle cell y = cells[t] (the
     surface cells of map_cells, with their local (i, j, k)) whose cell x = y + c_q is an
     interior FLUID or INTERFACE cell, the link (x, q, t): x pulls q from the particle slot
     (q, y). Order: q, then the cells in list order (so that the fill and the force read each
     population array in about increasing cell order). A link is 13 bytes (x int64, q int8,
     t int32): the particle, lever arm and wall velocity come from the cell t (link_geometry).
-    Writes the link arrays up to their capacity; returns the number of links (more than the
-    capacity: grow the arrays and call again)."""
+
+    Also the missing faces (t, q): y interior, x neither liquid nor a cell of y's particle
+    (pid): a wall, an obstacle or another particle the particle touches (see missing_faces).
+    Writes the arrays up to their capacities; returns the numbers of links and of missing
+    faces (more than a capacity: grow the arrays and call again)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     cap = link_x.shape[0]
+    mcap = miss_t.shape[0]
     m = 0
+    nm = 0
     for q in range(1, 19):
         cqx = _C[q, 0]
         cqy = _C[q, 1]
         cqz = _C[q, 2]
         o = cqx + cqy * nx + cqz * nx * ny
         for t in range(n_cells):
-            i = cell_ijk[t, 0] + cqx
-            j = cell_ijk[t, 1] + cqy
-            k = cell_ijk[t, 2] + cqz
-            if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
-                continue
+            i0 = cell_ijk[t, 0]
+            j0 = cell_ijk[t, 1]
+            k0 = cell_ijk[t, 2]
+            i = i0 + cqx
+            j = j0 + cqy
+            k = k0 + cqz
             x = cells[t] + o
-            f = flag[x]
-            if f != FLUID and f != INTERFACE:
+            if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
+                if i < 0 or i > nx - 1 or j < 0 or j > ny - 1 or k < 0 or k > nz - 1:
+                    continue
+                f = flag[x]
+                if f == FLUID or f == INTERFACE:
+                    continue  # another block's link
+            else:
+                f = flag[x]
+                if f == FLUID or f == INTERFACE:
+                    if m < cap:
+                        link_x[m] = x
+                        link_q[m] = q
+                        link_t[m] = t
+                    m += 1
+                    continue
+            if i0 < 1 or i0 > nx - 2 or j0 < 1 or j0 > ny - 2 or k0 < 1 or k0 > nz - 2:
+                continue  # the face of a ghost cell: its owner's
+            if f == PARTICLE and pid[x] == pid[cells[t]]:
                 continue
-            if m < cap:
-                link_x[m] = x
-                link_q[m] = q
-                link_t[m] = t
-            m += 1
-    return m
+            if nm < mcap:
+                miss_t[nm] = t
+                miss_q[nm] = q
+            nm += 1
+    return m, nm
+
+
+@numba.njit(cache=True)
+def missing_faces(miss_t, miss_q, n_miss, cells, cell_r, pid, acc):
+    """Add to acc (n, 2 NC; _acc_add) the sums over the missing faces (t, q) of build_links of
+    w_q c_q (components 6-8) and cell_r[t] x w_q c_q (9-11). Over a particle's closed surface
+    the faces' w_q c_q sum to zero, so these are the sums over its links of w_q c_qb and of
+    w_q r x c_qb (r the link midpoint's lever arm cell_r + c_q / 2; c_q x c_qb = 0), exactly
+    zero for a particle surrounded by liquid (Coupling.corrected)."""
+    for l in range(n_miss):
+        t = miss_t[l]
+        q = np.int64(miss_q[l])
+        p = pid[cells[t]]
+        w = _W[q]
+        cx = w * _C[q, 0]
+        cy = w * _C[q, 1]
+        cz = w * _C[q, 2]
+        rx = cell_r[t, 0]
+        ry = cell_r[t, 1]
+        rz = cell_r[t, 2]
+        _acc_add(acc, p, 6, cx)
+        _acc_add(acc, p, 7, cy)
+        _acc_add(acc, p, 8, cz)
+        _acc_add(acc, p, 9, ry * cz - rz * cy)
+        _acc_add(acc, p, 10, rz * cx - rx * cz)
+        _acc_add(acc, p, 11, rx * cy - ry * cx)
 
 
 @numba.njit(inline="always")
@@ -284,6 +331,9 @@ FORCE_EXP = 54
 
 
 NC = 14  # fixed-point components per particle (see fill_and_force)
+_WQ = np.rint(W * 2.0 ** 54).astype(np.int64)  # w_q in units of 2^-FORCE_EXP (FORCE_EXP = 54)
+WH = _WQ >> 26
+WL = _WQ - (WH << 26)
 
 
 @numba.njit(inline="always")
@@ -342,10 +392,9 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
     its links of
       0-2   the momentum exchange dF (link_forces),
       3-5   its torque r x dF,
-      6-8   w_q c_qb,
-      9-11  w_q r x c_qb,
       12    (f_in + f_out) / 2,
       13    w_q,
+    (6-11, w_q c_qb and w_q r x c_qb, come from the missing faces: missing_faces)
     summed in a local buffer while consecutive links belong to one particle (links come by
     direction, then by cell in particle order). Over a particle's whole surface the sums 6-11
     are zero (a discrete closed surface); where it touches a wall or another particle they
@@ -393,19 +442,9 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         _loc_add(loc, 3, ry * fz - rz * fy)
         _loc_add(loc, 4, rz * fx - rx * fz)
         _loc_add(loc, 5, rx * fy - ry * fx)
-        qb = _OPP[q]
-        w = _W[q]
-        cx = w * _C[qb, 0]
-        cy = w * _C[qb, 1]
-        cz = w * _C[qb, 2]
-        _loc_add(loc, 6, cx)
-        _loc_add(loc, 7, cy)
-        _loc_add(loc, 8, cz)
-        _loc_add(loc, 9, ry * cz - rz * cy)
-        _loc_add(loc, 10, rz * cx - rx * cz)
-        _loc_add(loc, 11, rx * cy - ry * cx)
         _loc_add(loc, 12, 0.5 * (fin + fout))
-        _loc_add(loc, 13, w)
+        loc[13] += WH[q]  # w_q, rounded like _q, from tables
+        loc[NC + 13] += WL[q]
     if cur >= 0:
         for k in range(2 * NC):
             acc[cur, k] += loc[k]
