@@ -159,3 +159,32 @@ def test_averaged_force_is_stable_at_low_viscosity():
     assert np.all(np.abs(np.diff(v[20:])) < 0.01)  # no alternating force
     with pytest.raises(InstabilityError):
         launch_speeds("held", 200)
+
+
+def test_sphere_settling_onto_the_floor_with_lubrication():
+    """A sphere (d = 8) settling onto the floor of its tank (10 g, Re 0.06): it slows down in the
+    last cell of the gap (the lattice resolves the film down to about a cell, the lubrication
+    correction below 2/3 of a cell, its coefficient capped at half the sphere's mass per step
+    below a gap of about 0.1 cell) and comes to rest on the floor without a rebound, its
+    overlap that of the contact under the sphere's weight (the DEM's softened Hertz law).
+    Measured: 8.7 mm/s at a gap of 0.8 cell, 4.0 at 0.2, lands at 3.9 mm/s, rests at an
+    overlap of 0.037 cell. Without the correction: 13 mm/s at 0.27 cell, a rebound, the
+    deepest overlap 0.040 cell."""
+    sets = ['particles.particle=[{position=[0.012, 0.012, 0.005], diameter=0.008, material="sphere"}]',
+            "domain.size=[0.024, 0.024, 0.024]", "domain.gravity=[0.0, 0.0, -98.1]",
+            "time.characteristic_velocity=0.1"]
+    run = make(os.path.join(REPO, "jobs", "scenes", "settling_sphere.toml"), sets)
+    g = run.granular
+    gap, v = [], []
+    for _ in range(2000):
+        run.run(1)
+        gap.append(g.store.x[0, 2] / 1e-3 - 4.0)  # cells
+        v.append(g.store.v[0, 2] * 1e3)  # mm/s
+    gap, v = np.array(gap), np.array(v)
+    far = v[(gap > 0.7) & (gap < 0.9)].mean()
+    near = v[(gap > 0.15) & (gap < 0.25)].mean()
+    assert far < -5.0 and near > 0.65 * far, (far, near)  # slower near the floor (measured 0.47)
+    rest = gap[-1]
+    assert -0.05 < rest < 0.0 and abs(v[-1]) < 0.01  # mm/s: at rest
+    assert gap.min() > rest - 1e-4  # no overshoot beyond the resting overlap
+    assert v.max() < 1e-3  # no rebound
