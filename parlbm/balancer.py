@@ -21,6 +21,11 @@ Before the cuts are computed, the plane costs of each slab are scaled towards it
 cost (Balancer._corrected, half-way in the logarithm): the fit sets how the cost is spread
 over the planes, the measurement corrects how much each slab costs.
 
+A re-split is done only when it pays: the predicted seconds saved over the next checks (at
+most HORIZON of them, and not past the run's end) must exceed its cost, the last re-split's
+seconds plus, for block widths the run has not had, the compile of their kernels (the last
+one measured; COMPILE_SECONDS before).
+
 Collective: maybe_rebalance must be called on every rank at the same step (a Simulation
 callback on a step schedule).
 """
@@ -39,6 +44,8 @@ FALLBACK = (2e-9, 15e-9, 100e-9, 3e-9, 20e-9, 1e-6)  # seconds per cell (particl
 FALLBACK_OVERHEAD = 3e-4                              # seconds per step and rank
 MIN_FLUID_WIDTH = 4  # planes: the ghost layer and the free surface's band stay inside a block
 MIN_GAIN = 0.97      # re-split only if the predicted imbalance drops below this times the current
+HORIZON = 10         # checks over which a re-split must pay for itself (at most: the run's end)
+COMPILE_SECONDS = 10.0  # the kernels of a new block shape, before a compile was measured (2-core VM)
 
 
 class Balancer:
@@ -66,6 +73,10 @@ class Balancer:
         # the first interval holds the run's first step, which loads or compiles the kernels:
         # measured, but neither fitted nor averaged
         self._warmup = True
+        self.skipped = 0  # re-splits not done: the predicted saving did not pay for their cost
+        self.compile_seconds = COMPILE_SECONDS
+        self._seen = self._widths(run.grid.cuts)  # block widths whose kernels this process has
+        self._pending_cold = False
         self._mark()
 
     def attach(self):
@@ -112,6 +123,24 @@ class Balancer:
             local[:, :5] = B.plane_counts(codes, 5, axis, int(run.sub.start[axis]), n)
         local[:, 5] = B.item_plane_counts(self._positions(), 0.0, run.scene.domain.dx, axis, n)
         return self.model.costs(B.global_plane_counts(run.comm, local))
+
+    def _widths(self, cuts):
+        return {(a, b - c) for a, cut in enumerate(cuts) for c, b in zip(cut, cut[1:])}
+
+    def worth(self, step, new, step_seconds, pred_old, pred_new):
+        """(predicted seconds saved, predicted seconds spent) by re-splitting to `new` now.
+        Saved: the slowest rank's work per step (`step_seconds`) times the predicted drop of
+        max/mean, over the steps to the end of the run, at most HORIZON checks (the load keeps
+        changing). Spent: the last re-split's seconds, plus the compile of the kernels of
+        block widths this run has not had yet (the last such compile, COMPILE_SECONDS before
+        one was measured). Local (every rank has the same numbers)."""
+        run = self.run
+        horizon = max(0, min(run.sim.stop_step - step, HORIZON * self.every))
+        saved = step_seconds * max(0.0, 1.0 - pred_new / pred_old) * horizon
+        spent = self.history[-1]["seconds"] if self.history else 0.1
+        if run.fluid is not None and not self._widths(new) <= self._seen:
+            spent += self.compile_seconds
+        return saved, spent
 
     def _cold_shape(self):
         """This rank's block shape ("nx x ny x nz") if its generated kernels are not in numba's
@@ -172,6 +201,8 @@ class Balancer:
             first = comm.allreduce(run.first_step_seconds, op=_max())
             self.history[-1]["first_step_seconds"] = first
             self.first_step_seconds += first
+            if self._pending_cold:  # the estimate of a compile for the next decisions
+                self.compile_seconds = first
             if self.verbose:
                 print(f"first {run.EXCLUDED_AFTER_RESPLIT} steps after the re-split at step "
                       f"{self.history[-1]['step']}: {first:.2f} s "
@@ -206,9 +237,15 @@ class Balancer:
         new = tuple(tuple(int(v) for v in c) for c in new)
         if new == tuple(old) or not (self.force or pred_new < MIN_GAIN * pred_old):
             return None
+        gain, cost = self.worth(step, new, S.max() / steps if usable else 0.0, pred_old, pred_new)
+        if not self.force and gain <= cost:
+            self.skipped += 1
+            return None
         secs = run.resplit(new)
         self.seconds += secs
         cold = comm.allgather(self._cold_shape())
+        self._seen.update(self._widths(new))
+        self._pending_cold = any(cold)
         self._mark()
         entry = {"step": int(step), "time": run.sim.time, "old_cuts": [list(c) for c in old],
                  "new_cuts": [list(c) for c in new], "measured_imbalance": measured,
@@ -239,7 +276,8 @@ class Balancer:
         info = getattr(self.run, "_run_info", None)
         if info is not None:
             info["load_balance"] = {"every": self.every, "threshold": self.threshold, "checks": self.checks,
-                                    "rebalance_count": len(self.history), "resplit_seconds": self.seconds,
+                                    "rebalance_count": len(self.history), "not_worth_it": self.skipped,
+                                    "resplit_seconds": self.seconds,
                                     "first_step_seconds": self.first_step_seconds,
                                     "mean_imbalance": self.mean_imbalance(),
                                     "cost_model": self.model.describe(),
@@ -249,7 +287,8 @@ class Balancer:
         """One line for the end of a run."""
         m = self.mean_imbalance()
         imb = f"time-averaged imbalance {m:.3f}" if m is not None else "no interval measured"
-        return (f"load balance: {len(self.history)} re-split(s) in {self.checks} checks, {self.seconds:.2f} s "
+        return (f"load balance: {len(self.history)} re-split(s) in {self.checks} checks ({self.skipped} not worth "
+                f"their cost), {self.seconds:.2f} s "
                 f"moving and rebuilding, {self.first_step_seconds:.2f} s in the first steps after them; {imb}; "
                 f"cost model {self.model.describe()}")
 

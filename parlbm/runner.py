@@ -491,7 +491,9 @@ def main_run(args) -> int:
         if comm.Get_size() > 1:
             from parlbm.balancer import Balancer
 
-            balancer = Balancer(run, log=not args.quiet).attach()
+            # PARLBM_BALANCE_FORCE=1 (tests): re-split at every check whose cuts differ
+            force = os.environ.get("PARLBM_BALANCE_FORCE", "") == "1"
+            balancer = Balancer(run, force=force, log=not args.quiet).attach()
         elif comm.Get_rank() == 0 and not args.quiet:
             print("note: parallel.balance: one rank, nothing to balance", file=sys.stderr, flush=True)
     run.run(args.steps)

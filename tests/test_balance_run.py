@@ -13,7 +13,8 @@ from xdmfcheck import xdmf_problems
 
 SCENE = os.path.join(REPO, "tests", "scenes", "dambreak_small.toml")
 # snapshots every 40 steps; one balance check at step 100, on the fallback weights (the first
-# interval is not fitted), so the new cuts are the same in every run: one set of new block shapes
+# interval is not fitted), so the new cuts are the same in every run: one set of new block shapes.
+# PARLBM_BALANCE_FORCE: re-split although a run of 150 steps would not pay for the compile.
 SETS = ["--set", "output.every=0.002", "--set", "output.checkpoint_every=0.005", "--quiet"]
 BALANCE = ["--set", "parallel.balance={every=100, threshold=1.000001}"]
 
@@ -30,7 +31,8 @@ def fields(path):
 
 def test_balanced_run_writes_what_the_static_one_writes(tmp_path):
     bal, ref = str(tmp_path / "balanced"), str(tmp_path / "static")
-    p = run_cli(["run", SCENE, "--out", bal, "--steps", "150", *SETS, *BALANCE], ranks=2)
+    p = run_cli(["run", SCENE, "--out", bal, "--steps", "150", *SETS, *BALANCE], ranks=2,
+                env={"PARLBM_BALANCE_FORCE": "1"})
     run_cli(["run", SCENE, "--out", ref, "--steps", "150", *SETS], ranks=2)
     info = json.load(open(os.path.join(bal, "run.json")))
     assert len(info["rebalance"]) == 1, p.stdout
