@@ -9,11 +9,12 @@ The order of work in a coupled time step (lattice units, dt = 1):
      ids of the ghosted block, the covered cells give their mass and momentum to the
      particles, the uncovered cells are refilled, the moving links are built. Collective (a
      halo exchange of the refill densities). When it returns True the flags changed on this
-     rank: call `fluid.rebuild()` (runs and wall links);
+     rank: call `fluid.rebuild_runs()` (the wall links keep the particle cells' links);
   3. fluid: `prepare()` (population halo exchange, wall links), then `Coupling.fill()`
      (moving links; it must come after the exchange, which would overwrite ghost slots);
-  4. `Coupling.forces()`: hydrodynamic force and torque on each particle for this step;
-  5. DEM sub-steps with that force.
+  4. `Coupling.forces()`: hydrodynamic force and torque on each particle for this step (in a
+     run: `forces_fixed()` summed over the ranks, then `corrected`);
+  5. DEM sub-steps with that force (parlbm.phases.CouplingPhase composes all this).
 
 The map must come after the swap and before the halo exchange: the uncovered cells refilled
 in the interior reach the neighbours' ghosts through that exchange, and the covered cells'
@@ -227,7 +228,8 @@ class Coupling:
         self.epoch += 1
         n_new, self.n_surf, n_cov, n_unc = kc.map_cells(
             cx, cr, cp, co, self.lo, self.dims, self.flag_flat, self.pid, self.stamp, self.epoch, self.cells,
-            self.n_cells, self._new, self.surf, self.surf_ijk, self.surf_r, self._cov, self._cov_p, self._unc, self._unc_p)
+            self.n_cells, self._new, self.surf, self.surf_ijk, self.surf_r, self._cov, self._cov_p, self._unc,
+            self._unc_p)
         self.cells, self._new = self._new, self.cells
         self.n_cells, self.n_cov, self.n_unc = n_new, n_cov, n_unc
         if n_unc and prev_ids is not None and self.ids is not None and not np.array_equal(prev_ids, self.ids):

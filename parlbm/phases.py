@@ -842,8 +842,8 @@ class CouplingPhase(Phase):
     def kernels(self):
         from parlbm.kernels import coupling as kc
 
-        return [], [kc.map_cells, kc.build_links, kc.fill_and_force, kc.covered_transfer, kc.neighbour_density,
-                    kc.refill]
+        return [], [kc.map_cells, kc.build_links, kc.fill_and_force, kc.missing_faces, kc.covered_transfer,
+                    kc.neighbour_density, kc.refill, kc.lubrication_pairs, kc.lubrication_walls]
 
     def info(self):
         return {"dem_substeps": self.substeps}

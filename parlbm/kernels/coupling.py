@@ -65,7 +65,8 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
 
     Reads: cx (m, 3) component centres (global lattice coordinates; periodic images are
     separate entries, already shifted by the caller), cr (m,) radii, cp (m,) owning particle
-    index, co (m, 3) the component's offset from its particle's centre, lo (3,) global index of local cell 0, shape (3,) ghosted shape, old_cells[:n_old]
+    index, co (m, 3) the component's offset from its particle's centre, lo (3,) global index of
+    local cell 0, shape (3,) ghosted shape, old_cells[:n_old]
     (the particle cells of the previous map). Writes: flag (flat uint8), pid (flat: particle
     index of each particle cell, -1 elsewhere), stamp (flat int64: epoch for the cells of this
     map, -epoch for the cells it uncovered), new_cells (the particle cells now, in component
