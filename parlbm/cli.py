@@ -1,4 +1,4 @@
-"""Command line: python -m parlbm {run,check,study,bench,inspect,plot} ...
+"""Command line: python -m parlbm {run,check,study,bench,inspect,plot,report,jobscript} ...
 
 Every command runs under `guarded`, which turns an exception on any rank into a prompt end
 of the whole MPI job with that rank's message (MPI_Abort), so a failure never hangs.
@@ -96,6 +96,30 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--step", type=int, default=None, help="snapshot step (default: the last)")
     pl.add_argument("--out", required=True, metavar="FILE.png")
 
+    rp = sub.add_parser("report", help="PNG plots and summary.md of a finished or checkpointed run (DIR/report/)")
+    rp.add_argument("dir")
+    rp.add_argument("--out", default=None, metavar="FOLDER", help="where to write them (default: DIR/report)")
+
+    js = sub.add_parser("jobscript", help="a SLURM job script for a scene (printed, or written with -o)")
+    js.add_argument("scene")
+    js.add_argument("--nodes", required=True, metavar="N")
+    js.add_argument("--tasks-per-node", required=True, metavar="M")
+    js.add_argument("--time", required=True, metavar="HH:MM:SS", help="wall-time limit of each job")
+    js.add_argument("--cpus-per-task", default="1", metavar="C", help="cores per rank: NUMBA_NUM_THREADS (default 1)")
+    js.add_argument("--kind", default=None, choices=("batch", "array", "chain"),
+                    help="batch (default), array (one job per value of --array) or chain (segments after each other)")
+    js.add_argument("--array", default=None, metavar="KEY=V1,V2,...", help="a scene key and its values (kind array)")
+    js.add_argument("--segments", default="3", metavar="K", help="jobs in a chain (kind chain; default 3)")
+    js.add_argument("--partition", default=None, metavar="P")
+    js.add_argument("--account", default=None, metavar="A")
+    js.add_argument("--out", default=None, metavar="DIR", help="run directory (default: runs/<scene name>)")
+    js.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scene key")
+    js.add_argument("--signal-seconds", default=None, metavar="S",
+                    help="seconds before the limit at which the job checkpoints (default: 5%% of --time, 60 to 600)")
+    js.add_argument("--mpi", default="pmi2", metavar="PLUGIN", help="srun --mpi plugin (default pmi2; none to omit)")
+    js.add_argument("--job-name", default=None, metavar="NAME")
+    js.add_argument("-o", "--output", default=None, metavar="FILE", help="write the script here instead of printing it")
+
     c = sub.add_parser("check", help="lattice parameters and stability verdict; no run")
     c.add_argument("scene")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -181,6 +205,14 @@ def _dispatch(argv) -> int:
         from parlbm.plot import main_plot
 
         return main_plot(args)
+    if args.command == "report":
+        from parlbm.report import main_report
+
+        return main_report(args)
+    if args.command == "jobscript":
+        from parlbm.jobscript import main_jobscript
+
+        return main_jobscript(args)
     if args.command == "study":
         from parlbm.study import main_study
 
