@@ -667,6 +667,15 @@ class CouplingPhase(Phase):
         # particles whose bounding sphere can reach a block's ghost layer, and their
         # lubrication partners (gaps below LUB_H_C), are on that block
         self.width = 2.0 * rmax + 2.0 * self.dx
+        split = np.asarray(run.grid.dims) > 1
+        if split.any() and self.width > float(np.min(g.mig.min_block[split])) * (1 + 1e-9):
+            from parlbm.errors import UserError
+
+            cells = int(math.ceil(self.width / self.dx - 1e-9))
+            raise UserError(f"the coupling needs blocks at least {cells} cells wide (two bounding diameters of the "
+                            f"largest particle and two cells), the process grid {list(run.grid.dims)} gives "
+                            f"{int(round(float(np.min(g.mig.min_block[split])) / self.dx))}: use fewer ranks or "
+                            "another parallel.grid")
         self.mu = (self.fluid.tau - 0.5) / 3.0  # lattice dynamic viscosity (rho = 1)
         wp, wn, _ = g.walls
         self.walls = (np.ascontiguousarray(wn, dtype=np.float64),
