@@ -169,3 +169,18 @@ def test_rank_invariance_and_restart(scene_path, shared_dir):
     d = make(scene_path, comm, os.path.join(shared_dir, "d"))
     assert read_checkpoint(path, d) == N
     assert_same(ref, gathered(d.run(N), comm), f"restart 1 -> {comm.size}")
+
+
+def test_resplit_continues_bit_for_bit(scene_path):
+    """A load balancer's re-split (Run.resplit: the state moves to new slab bounds, the phases
+    are rebuilt and load it) in the middle of a coupled run gives the straight run's bits."""
+    comm = MPI.COMM_WORLD
+    ref = gathered(make(scene_path, comm).run(2 * N), comm)
+    a = make(scene_path, comm).run(N)
+    cuts = [list(c) for c in a.grid.cuts]
+    n = len(cuts[0]) - 1
+    assert n == comm.size  # slabs along x (36 cells)
+    cuts[0] = [0] + [int(36 * k / n) - 2 for k in range(1, n)] + [36]
+    a.resplit(cuts)
+    assert [list(c) for c in a.grid.cuts] == cuts
+    assert_same(ref, gathered(a.run(N), comm), f"re-split to {cuts[0]}")
