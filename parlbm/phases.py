@@ -708,9 +708,11 @@ class CouplingPhase(Phase):
         rec["id"], rec["x"], rec["x0"] = s.id[:n], s.x[:n], s.x[:n]
         rec["v"], rec["w"], rec["q"] = s.v[:n], s.w[:n], s.q[:n]
         rec["radius"], rec["shape"], rec["m"] = s.radius[:n], s.shape[:n], s.m[:n]
-        ghosts = g.mig.ghosts(s.x[:n], self.width, lambda rows: rec[rows]) if g.mig.links else rec[:0]
+        # without other ranks the ghosts are periodic copies of the owned particles (the map
+        # makes the images itself)
+        ghosts = g.mig.ghosts(s.x[:n], self.width, lambda rows: rec[rows]) if g.mig.peers else rec[:0]
         self.ghost_ids = np.ascontiguousarray(ghosts["id"])
-        both = np.concatenate([rec, ghosts])
+        both = np.concatenate([rec, ghosts]) if len(ghosts) else rec
         ids = both["id"]
         order = np.argsort(ids, kind="stable")  # owned rows first among copies of one id
         first = np.ones(len(order), bool)
@@ -741,7 +743,7 @@ class CouplingPhase(Phase):
             raise FloatingPointError("coupling: a particle's hydrodynamic force sum is out of the fixed-point range")
         own = self.rows < n
         tot = g.mig.return_sums(g.store.id[:n], self.rows[own], terms[own], self.ghost_ids, self.rows[~own] - n,
-                                terms[~own]) if g.mig.links else self._own_sums(terms, self.rows, n)
+                                terms[~own]) if g.mig.peers else self._own_sums(terms, self.rows, n)
         force, torque = cp.corrected(cp.fixed_value(tot))
         if self.HYDRO == "averaged":
             raw = np.hstack([force, torque])
@@ -776,14 +778,14 @@ class CouplingPhase(Phase):
         s, n = g.store, g.store.n
         rec = np.empty(n, self.LAST)
         rec["id"], rec["x"], rec["f"] = s.id[:n], s.x[:n], raw
-        ghosts = g.mig.ghosts(s.x[:n], self.width, lambda rows: rec[rows]) if g.mig.links else rec[:0]
-        both = np.concatenate([rec, ghosts])
+        ghosts = g.mig.ghosts(s.x[:n], self.width, lambda rows: rec[rows]) if g.mig.peers else rec[:0]
+        both = np.concatenate([rec, ghosts]) if len(ghosts) else rec
         ids, first = np.unique(both["id"], return_index=True)  # copies of one id hold the same bits
         self.prev_ids, self.prev = ids, both["f"][first]
 
     @staticmethod
     def _own_sums(terms, rows, n):
-        """Without neighbours (one block, no periodic axis) every row is owned, once."""
+        """Without other ranks every row is owned, once."""
         out = np.zeros((n, terms.shape[1]))
         out[rows] = terms
         return out
