@@ -356,7 +356,8 @@ BASE_BYTES = 250_000_000
 PHASE_PARTS = {"fluid": ("populations", "flags and boundary ids", "wall links", "fluid runs", "halo buffers"),
                "rheology": ("rheology (tau)",),
                "free surface": ("free surface", "free-surface halo buffers"),
-               "granular": ("particles", "flags (snapshots)")}
+               "granular": ("particles", "flags (snapshots)"),
+               "coupling": ("coupling",)}
 
 
 def particle_row_bytes(max_contacts: int = 24) -> int:
@@ -433,13 +434,40 @@ def particle_count(scene) -> int:
     return n
 
 
-def particle_rows(scene, cuts, dx) -> int:
+def coupling_bytes(scene, dx, G, touch) -> int:
+    """The coupling phase's arrays on a block of G ghosted cells that `touch` particles (and
+    periodic images) cover cells of (parlbm.coupling.Coupling): a particle id, a stamp and a
+    density per cell and the flags' flat copy (21 bytes per cell); the cell, surface and
+    covered lists, sized to the particles' bounding boxes of (d / dx + 2)^3 cells (88 bytes a
+    cell of the bound; 60 on average, fitted on the coupled scenes); five links of 13 bytes per
+    surface cell. Within 9% on 1, 2 and 3 ranks (tests/test_memory.py)."""
+    P = scene.particles
+    box = area = 0.0
+    n = 0
+    for g in P.groups:
+        dia = np.asarray(g.psd.diameters if g.psd else (g.diameter,), float)
+        frac = np.asarray(g.psd.mass_fractions if g.psd else (1.0,), float)
+        box += float(np.sum(frac * (np.floor(dia / dx) + 2.0) ** 3))
+        area += float(np.sum(frac * dia ** 2))
+        n += 1
+    for q in P.particles:
+        box += (math.floor(q.diameter / dx) + 2.0) ** 3
+        area += q.diameter ** 2
+        n += 1
+    n = max(n, 1)
+    surface = touch * math.pi * (area / n) / dx ** 2
+    return int(21 * G + 60 * touch * box / n + 5 * 13 * surface)
+
+
+def particle_rows(scene, cuts, dx) -> tuple[int, int]:
     """Rows of the particle store of the most loaded block after the first step: it starts at
     its even share n / ranks + 64, grows to hold the particles it owns (each group's count
     spread evenly over its box, explicit particles where they are) and doubles when its
     ghosts (particles within a largest diameter (two bounding radii) beyond its faces, periodic images
     included) first outgrow it
-    (parlbm.particles.ParticleStore.reserve). Blocks from the process grid's cuts (cells)."""
+    (parlbm.particles.ParticleStore.reserve). Blocks from the process grid's cuts (cells).
+    Returns (rows, the largest number of particles, periodic images included, whose centre
+    lies within half a largest diameter and a cell of a block: those that cover its cells)."""
     import itertools
 
     from parlbm.particles import _counts
@@ -465,22 +493,23 @@ def particle_rows(scene, cuts, dx) -> int:
             out += float(np.all((np.asarray(q.position) >= blo) & (np.asarray(q.position) < bhi)))
         return out
 
-    best = 0
+    best, best_touch = 0, 0.0
     for idx in itertools.product(*(range(len(c) - 1) for c in cuts)):
         blo = np.array([cuts[a][i] * dx for a, i in enumerate(idx)])
         bhi = np.array([cuts[a][i + 1] * dx for a, i in enumerate(idx)])
         own = share(blo, bhi)
-        ghosts = -own  # the particles in reach of the block, periodic images included
+        ghosts, touch = -own, 0.0  # the particles in reach of the block, periodic images included
         for shift in itertools.product(*(((-1, 0, 1) if scene.domain.periodic[a] else (0,)) for a in range(3))):
             off = np.array(shift) * np.array(scene.domain.size, float)
             ghosts += share(blo - dmax + off, bhi + dmax + off)
+            touch += share(blo - 0.5 * dmax - dx + off, bhi + 0.5 * dmax + dx + off)  # reach its ghosted cells
         rows = n // ranks + 64
         if own > rows:
             rows = max(math.ceil(own), 2 * rows)
         if own + ghosts > rows:
             rows = max(math.ceil(own + ghosts), 2 * rows)
-        best = max(best, rows)
-    return best
+        best, best_touch = max(best, rows), max(best_touch, touch)
+    return best, int(math.ceil(best_touch))
 
 
 def memory_estimate(scene, params: LatticeParams, ranks: int = 1, dims="auto") -> MemoryEstimate:
@@ -551,6 +580,9 @@ def memory_estimate(scene, params: LatticeParams, ranks: int = 1, dims="auto") -
         parts["flags (snapshots)"] = 4 * G
     n = particle_count(scene)
     if n:
-        parts["particles"] = particle_row_bytes() * particle_rows(scene, grid.cuts, params.dx)
+        rows, touch = particle_rows(scene, grid.cuts, params.dx)
+        parts["particles"] = particle_row_bytes() * rows
+        if fluid is not None:
+            parts["coupling"] = coupling_bytes(scene, params.dx, G, touch)
     return MemoryEstimate(ranks=int(ranks), dims=tuple(grid.dims), block=block, parts=parts,
                           transient=int(transient), transient_source=source)

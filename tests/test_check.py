@@ -64,8 +64,9 @@ def test_override_makes_unstable_in_process(capsys):
 
 
 def test_check_refuses_what_run_refuses(tmp_path):
-    """A scene that `run` cannot run (here [fluid] with [particles]: no coupling yet) gets the
-    same refusal from `check`, not "verdict: stable": exit 2 and the same one-line message."""
+    """A scene that `run` cannot run (here [[fluid.fill]] with [particles]: no coupling with a
+    free surface yet) gets the same refusal from `check`, not "verdict: stable": exit 2 and the
+    same one-line message."""
     text = (SCENES / "stable.toml").read_text() + """
 [particles]
 [[particles.material]]
@@ -88,5 +89,5 @@ material = "grain"
                        capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert c.returncode == r.returncode == 2, (c.stdout, c.stderr, r.stderr)
     assert "verdict: stable" not in c.stdout
-    msg = "fluid-particle coupling is not available yet"
+    msg = "particles in a free-surface flow ([[fluid.fill]] regions with [particles]) are not available yet"
     assert msg in c.stderr and msg in r.stderr

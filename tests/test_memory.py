@@ -2,7 +2,8 @@
 numpy arrays a built run holds (Run.memory: every buffer reachable from each phase's objects,
 parlbm.phases.memory_by_phase), on 1 rank and per rank on 2 and 3 (tests/mpi). Measured errors:
 fluid within 5%, free surface within 5%, rheology within 0.1%, granular within 8% (the store's rows
-after its first growth)."""
+after its first growth), coupling within 9% (its cell lists follow the particles' bounding
+boxes)."""
 import os
 
 import numpy as np
@@ -15,13 +16,15 @@ from parlbm.scene import load_scene
 from parlbm.units import LatticeParams, memory_estimate
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TOL = {"fluid": 0.06, "rheology": 0.01, "free surface": 0.06, "granular": 0.10}
+TOL = {"fluid": 0.06, "rheology": 0.01, "free surface": 0.06, "granular": 0.10, "coupling": 0.12}
 CASES = {  # scene -> the phases it must have
     "tests/scenes/invariance.toml": ["fluid"],
     "tests/scenes/dambreak_small.toml": ["fluid", "free surface"],
     "jobs/scenes/slump.toml": ["fluid", "rheology", "free surface"],
     "jobs/scenes/granular_settling.toml": ["granular"],
     "jobs/scenes/granular_tetra_barrier.toml": ["granular"],
+    "jobs/scenes/settling_sphere.toml": ["fluid", "granular", "coupling"],
+    "jobs/scenes/suspension_periodic.toml": ["fluid", "granular", "coupling"],
 }
 
 
