@@ -23,7 +23,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GROUPS = (
     ["jobs/scenes/dam_break.toml", "jobs/scenes/slump.toml"],
     ["tests/scenes/open_channel.toml", "tests/scenes/invariance.toml", "jobs/scenes/demo_channel.toml",
-     "jobs/scenes/granular_tetra_barrier.toml", "jobs/scenes/granular_settling.toml"],
+     "jobs/scenes/granular_tetra_barrier.toml", "jobs/scenes/granular_settling.toml",
+     "jobs/scenes/settling_sphere.toml"],
 )
 
 
