@@ -64,11 +64,12 @@ class CostModel:
     `names`: the kinds (columns of the counts); `fallback`: seconds per cell (item) and step
     of each, used before the first measurement and as the prior of the fit; `overhead`: the
     fallback fixed seconds per step and rank. `window`: measurement intervals kept for the
-    fit (the newest). Local: each rank fits the same data to the same weights when it is
+    fit (the newest). `prior`: how many measured rows the fallback weighs (each weight's
+    relative deviation from it costs like that many rows missed by 100%). Local: each rank fits the same data to the same weights when it is
     given the same observations (the balancer gathers them).
     """
 
-    def __init__(self, names, fallback, overhead=0.0, window=8, prior=3e-3):
+    def __init__(self, names, fallback, overhead=0.0, window=8, prior=1.0):
         self.names = tuple(str(n) for n in names)
         self.fallback = np.asarray(fallback, float)
         if self.fallback.shape != (len(self.names),) or np.any(self.fallback <= 0):
@@ -94,7 +95,7 @@ class CostModel:
 
     def fit(self):
         """Least squares over the kept intervals and ranks: non-negative weights, pulled
-        towards the fallback (relative ridge `prior`). Sets `weights`, `overhead` and
+        towards the fallback (a ridge of `prior` rows). Sets `weights`, `overhead` and
         `residual` (rms of the misfit over rms of the measured times); returns the weights."""
         if not self.rows:
             return self.weights
@@ -103,7 +104,10 @@ class CostModel:
         prior = np.concatenate([[max(self.fallback_overhead, 1e-12)], self.fallback])
         # unknowns are multipliers theta of the prior: A diag(prior) theta = y, theta ~ 1
         M = A * prior
-        lam = self.prior * float(y @ y) / M.shape[1]
+        # the prior weighs like `prior` measured rows whose time is off by the weight's
+        # deviation: strong while there are few rows (one interval of 2 ranks cannot tell 6
+        # weights apart), weak once there are many
+        lam = self.prior * float(y @ y) / len(y)
         scale = np.sqrt(lam) * np.ones(M.shape[1])
         scale[0] = 0.0  # no prior on the fixed time: it is whatever the data say
         B = np.vstack([M, np.diag(scale)])

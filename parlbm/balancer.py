@@ -13,9 +13,9 @@ and step (stream-collide), interface 100 ns (exchange, reconstruction, conversio
 (until the coupling measures it), a particle 1 us per DEM step; fixed 0.3 ms per step.
 
 The measure is the series column's: each rank's wall time in its steps, the time in halo
-exchanges left out (Run.compute_seconds). The first interval of a run (its first step loads
-or compiles the kernels) is not fitted, and the first two steps after a re-split (the same for
-the new block shapes) are not counted.
+exchanges and in the DEM's particle exchanges left out (Run.compute_seconds). The first
+interval of a run (its first step loads or compiles the kernels) is not fitted, and the
+first two steps after a re-split (the same for the new block shapes) are not counted.
 
 Before the cuts are computed, the plane costs of each slab are scaled towards its measured
 cost (Balancer._corrected, half-way in the logarithm): the fit sets how the cost is spread
@@ -44,8 +44,10 @@ FALLBACK = (2e-9, 15e-9, 100e-9, 3e-9, 20e-9, 1e-6)  # seconds per cell (particl
 FALLBACK_OVERHEAD = 3e-4                              # seconds per step and rank
 MIN_FLUID_WIDTH = 4  # planes: the ghost layer and the free surface's band stay inside a block
 MIN_GAIN = 0.97      # re-split only if the predicted imbalance drops below this times the current
-HORIZON = 10         # checks over which a re-split must pay for itself (at most: the run's end)
-COMPILE_SECONDS = 10.0  # the kernels of a new block shape, before a compile was measured (2-core VM)
+HORIZON = 20         # checks over which a re-split must pay for itself (at most: the run's end)
+# the kernels of new block shapes, before a compile was measured: 1.7-6 s for the two
+# stream-collide kernels of each rank's new block on the 2-core VM (2 ranks), by its load
+COMPILE_SECONDS = 4.0
 
 
 class Balancer:
@@ -133,7 +135,8 @@ class Balancer:
         max/mean, over the steps to the end of the run, at most HORIZON checks (the load keeps
         changing). Spent: the last re-split's seconds, plus the compile of the kernels of
         block widths this run has not had yet (the last such compile, COMPILE_SECONDS before
-        one was measured). Local (every rank has the same numbers)."""
+        one was measured; a width whose kernels are in numba's disk cache costs less, which
+        this does not know). Local (every rank has the same numbers)."""
         run = self.run
         horizon = max(0, min(run.sim.stop_step - step, HORIZON * self.every))
         saved = step_seconds * max(0.0, 1.0 - pred_new / pred_old) * horizon

@@ -36,9 +36,9 @@ def test_fit_recovers_the_weights_of_synthetic_ranks():
         m.observe(counts, 100, seconds)
     w = m.fit()
     assert np.allclose(w[:4], true[:4], rtol=0.05)
-    assert abs(m.overhead - 2e-4) < 4e-5
+    assert 1e-4 < m.overhead < 4e-4  # takes what the prior keeps from the weights (it moves no cut)
     assert w[4] == pytest.approx(20e-9, rel=0.1)
-    assert m.residual < 0.01
+    assert m.residual < 0.05  # the prior (one row's weight) costs 3.4% here: fallback 2-3x off
     assert "residual" in m.describe()
 
 
