@@ -240,7 +240,9 @@ class Balancer:
         new = tuple(tuple(int(v) for v in c) for c in new)
         if new == tuple(old) or not (self.force or pred_new < MIN_GAIN * pred_old):
             return None
-        gain, cost = self.worth(step, new, S.max() / steps if usable else 0.0, pred_old, pred_new)
+        # the saving from the measured imbalance (the model's prediction of the current cuts
+        # is diluted by its fixed time) to the predicted one
+        gain, cost = self.worth(step, new, S.max() / steps if usable else 0.0, max(measured, pred_old), pred_new)
         if not self.force and gain <= cost:
             self.skipped += 1
             return None
