@@ -213,7 +213,7 @@ META = {
     "parallel.grid": ("", 'process grid: "auto" (slabs along the longest axis) or [px, py, pz]',
                       {"type": 'string or [int, int, int]', "rule": '"auto" or 3 positive integers; '
                                                                    'their product must be the rank count'}),
-    "parallel.balance": ("", "load balancing (accepted; no load balancer yet: the run warns)"),
+    "parallel.balance": ("", "dynamic load balancing: slabs re-split to equal measured cost (2+ ranks)"),
     "parallel.balance.every": ("steps", "check interval"),
     "parallel.balance.threshold": ("", "re-split when max/mean cost exceeds it"),
     "numerics.precision": ("", "population storage precision"),

@@ -178,11 +178,12 @@ def test_inspect_and_plot_on_region_snapshots(region_run, tmp_path):
 
 
 def test_balance_setting_is_not_silently_ignored(tmp_path):
-    """parallel.balance is part of the scene contract, but there is no load balancer yet: a
-    run that asks for one says so on stderr (and one that does not, says nothing)."""
+    """parallel.balance on one rank has nothing to balance: the run says so on stderr (and a
+    run that does not ask says nothing). On more ranks the balancer runs
+    (tests/test_balance_run.py)."""
     scene = os.path.join(REPO, "tests", "scenes", "stable.toml")
     asked = run_cli(["run", scene, "--out", str(tmp_path / "a"), "--steps", "2",
                      "--set", "parallel.balance={every=200, threshold=1.2}"])
-    assert "dynamic load balancing is not implemented yet" in asked.stderr
+    assert "parallel.balance: one rank, nothing to balance" in asked.stderr
     plain = run_cli(["run", scene, "--out", str(tmp_path / "b"), "--steps", "2"])
-    assert "balancing" not in plain.stderr
+    assert "balance" not in plain.stderr
