@@ -10,10 +10,18 @@ MPIEXEC=.venv/bin/mpiexec
 CORES=$(nproc)
 MODE=${1:-fast}
 REPORTS=$(mktemp -d)
-trap 'rm -rf "$REPORTS"' EXIT
+SLURM_STARTED=0
+trap 'rm -rf "$REPORTS"; (( SLURM_STARTED )) && tools/slurm_local.sh stop' EXIT
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
 MARK="not slow"
 [[ "$MODE" == slow ]] && MARK="slow"
+
+# A one-node SLURM on localhost for tests/test_slurm.py (installs slurm-wlm and munge if missing);
+# stopped by the trap above. If it cannot start, the test says why.
+if [[ "$MODE" != slow ]] && ! tools/slurm_local.sh status >/dev/null 2>&1; then
+    if tools/slurm_local.sh start; then SLURM_STARTED=1; else echo "== SLURM did not start: see tests/test_slurm.py"; fi
+fi
+export SLURM_CONF=${PARLBM_SLURM_DIR:-/tmp/parlbm-slurm}/slurm.conf
 
 echo "== serial tests ($MARK), NUMBA_NUM_THREADS=$CORES"
 NUMBA_NUM_THREADS=$CORES timeout -k 10 2400 "$PY" -m pytest -q -m "not mpi and ($MARK)" tests \
