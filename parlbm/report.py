@@ -330,6 +330,9 @@ def make_report(run_dir, out_dir=None):
                      f"line through {FRONT_WINDOW} rows)")
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.0, 5.8), sharex=True)
         a1.plot(front_t, front_x, marker=".", lw=1)
+        for n, (lo, _hi) in boxes.items():  # the obstacles' upstream faces
+            a1.axhline(lo[0], color="0.5", ls="--", lw=0.8)
+            a1.annotate(n, (front_t[0], lo[0]), fontsize=8, color="0.35", va="bottom")
         a1.set_ylabel("front position x (m)")
         a2.plot(front_t, speed, marker=".", lw=1)
         a2.set_ylabel("front speed (m/s)")

@@ -149,3 +149,17 @@ def test_report_not_a_run(tmp_path):
     assert p.returncode == 2 and "neither series.csv nor snapshots" in p.stderr
     p = run_cli(["report", str(tmp_path / "nope")], check=False)
     assert p.returncode == 2 and "is not a directory" in p.stderr
+
+
+def test_helpers():
+    # wall_seconds starts again at 0 after a restart: the intervals still add up
+    assert list(report.wall_intervals([0.0, 2.0, 5.0, 1.0, 4.0])) == [0.0, 2.0, 3.0, 1.0, 3.0]
+    assert math.isclose(report.mean_mlups([0.0, 2.0, 5.0, 1.0], [0.0, 10.0, 20.0, 40.0]),
+                        (10 * 2 + 20 * 3 + 40 * 1) / 6)
+    t = np.linspace(0, 1, 11)
+    assert np.allclose(report.front_speed(t, 0.5 + 2.0 * t), 2.0)
+    assert report.static_rows(5) == 1 and report.static_rows(11) == 2 and report.static_rows(30) == 3
+    assert report.peak([1.0, -3.0, 2.0]) == (1, -3.0)
+    lo, hi = report.obstacle_box({"shape": "cylinder", "base": [0.15, 0.03, 0.0], "axis": "z", "radius": 0.01,
+                                  "height": 0.05})
+    assert np.allclose(lo, [0.14, 0.02, 0.0]) and np.allclose(hi, [0.16, 0.04, 0.05])
