@@ -68,7 +68,7 @@ def scene_dict(case: str, n: int, precision: str) -> dict:
     return d
 
 
-def _dambreak3d_scene(n: int, precision: str, full: bool = False, viscosity: float = 0.5):
+def _dambreak3d_scene(n: int, precision: str, full: bool = False, viscosity: float = 0.5, bingham: bool = False):
     """A 3-D dam break in a closed tank (walls on every face): n x n/4 x n/2 cells, water
     column of a quarter of the length, full width and 3/4 of the height. `full`: the same
     tank filled with water (a fluid-only run: the fluid kernel on the dam break's tank)."""
@@ -84,6 +84,9 @@ def _dambreak3d_scene(n: int, precision: str, full: bool = False, viscosity: flo
                    "fill": [{"shape": "box", "min": [0, 0, 0], "max": top}]},
          "output": {"every": 10.0, "fields": ["velocity"]},
          "numerics": {"precision": precision}}
+    if bingham:  # the same viscosity as the plastic one, and a yield stress
+        d["fluid"].update({"rheology": "bingham", "plastic_viscosity": viscosity, "yield_stress": 5.0})
+        del d["fluid"]["viscosity"]
     return scene_from_dict(d)
 
 
@@ -178,8 +181,8 @@ def _bare_kernel_seconds(run, steps, comm) -> float:
 
 def memory_table(n: int) -> list[dict]:
     """Bytes per interior cell of each phase, for each feature set (fluid; + free surface;
-    + rheology; + particles) on one rank, and per particle of the granular phase: every
-    array each phase allocates (Run.memory). Collective."""
+    + rheology; particles; fluid + particles) on one rank, and per particle of the granular
+    phase: every array each phase allocates (Run.memory). Collective."""
     from mpi4py import MPI
 
     from parlbm.runner import Run
@@ -188,8 +191,9 @@ def memory_table(n: int) -> list[dict]:
     jobs = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "jobs", "scenes")
     sets = [("fluid", lambda: scene_from_dict(scene_dict("periodic", n, "float64"))),
             ("fluid + free surface", lambda: _dambreak3d_scene(n, "float64")),
-            ("fluid + rheology + free surface", lambda: load_scene(os.path.join(jobs, "slump.toml"))),
-            ("particles (dry granular)", lambda: load_scene(os.path.join(jobs, "granular_settling.toml")))]
+            ("fluid + rheology + free surface", lambda: _dambreak3d_scene(n, "float64", bingham=True)),
+            ("particles (dry granular)", lambda: load_scene(os.path.join(jobs, "granular_settling.toml"))),
+            ("fluid + particles (coupled)", lambda: load_scene(os.path.join(jobs, "suspension_periodic.toml")))]
     rows = []
     for name, make in sets:
         run = Run(make(), MPI.COMM_SELF, None, progress=False)

@@ -37,12 +37,13 @@ def test_bench_quick_output_is_sane(tmp_path):
         assert 0 < c["full_step_vs_bare_kernel"] < 1.5, (c["case"], c["full_step_vs_bare_kernel"])
     mem = {r["features"]: r for r in d["memory"]}
     assert list(mem) == ["fluid", "fluid + free surface", "fluid + rheology + free surface",
-                         "particles (dry granular)"]
+                         "particles (dry granular)", "fluid + particles (coupled)"]
     # the populations alone are 2 x 19 x 8 bytes per cell in float64
     assert all(r["bytes_per_cell"]["fluid"] > 2 * 19 * 8 for r in d["memory"][:3])
     assert set(mem["fluid"]["bytes_per_cell"]) == {"fluid"}  # a full box allocates no free surface
     assert mem["fluid + rheology + free surface"]["bytes_per_cell"]["rheology"] >= 8
     assert positive(mem["particles (dry granular)"]["bytes_per_particle"])
+    assert mem["fluid + particles (coupled)"]["bytes_per_cell"]["coupling"] >= 21  # ids, stamps, densities
     assert d["summary"] and all(positive(v) for v in d["summary"].values())
     assert "MLUPS" in p.stdout and "periodic" in p.stdout
 
