@@ -277,6 +277,29 @@ def _tau_verdicts(key: str, tau: float, collision: str) -> list[Verdict]:
     return out
 
 
+PARTICLE_CELLS_MIN = 6  # cells across a coupled particle below which its drag is under-resolved
+
+
+def _particle_resolution(scene, dx) -> list[Verdict]:
+    """A warning for coupled particles under PARTICLE_CELLS_MIN cells across. Measured
+    (tests/test_stability_extremes.py): a 3-cell sphere settles at 1.27 times the Stokes speed
+    in a box 4 diameters wide, where the walls should slow it well below it; 6 and 12 cells
+    across settle at 0.35-0.37 of Stokes in a box 3 diameters wide."""
+    if not scene.has_particles:
+        return []
+    P = scene.particles
+    ds = [q.diameter for q in P.particles]
+    for g in P.groups:
+        ds += list(g.psd.diameters if g.psd else (g.diameter,))
+    if not ds or min(ds) / dx >= PARTICLE_CELLS_MIN:
+        return []
+    d = min(ds)
+    return [Verdict("warn", "particles", f"the smallest particle is {d / dx:.3g} cells across (diameter {d:g} m, "
+                                         f"dx = {dx:g} m): below {PARTICLE_CELLS_MIN} cells its drag is "
+                                         f"under-resolved (a 3-cell sphere settles faster than Stokes' speed); "
+                                         f"use domain.dx <= {d / PARTICLE_CELLS_MIN:.3g} m")]
+
+
 def assess(params: LatticeParams, scene) -> list[Verdict]:
     """Stability verdicts for the lattice parameters of a scene (tau, Mach, compressibility).
 
@@ -296,6 +319,7 @@ def assess(params: LatticeParams, scene) -> list[Verdict]:
         out.append(Verdict("warn", "tau", f"tau = {params.tau:.6g} is outside [fluid.tau_min, fluid.tau_max] = "
                                           f"[{fluid.tau_min:g}, {fluid.tau_max:g}]: with LES the relaxation time is "
                                           f"clipped, so the fluid runs at {bound} instead; set {bound} to admit it"))
+    out += _particle_resolution(scene, params.dx)
     m, u, U = params.mach, params.u_lattice, params.velocity_scale
     detail = f"(u_lattice = U dt/dx = {u:.3g}, U = {U:.3g} m/s)"
     if m > MACH_MAX:

@@ -10,6 +10,7 @@ Flows (lattice units, dx = dt = 1, density 1):
   the velocity gradients and the nonlinearity that make tau -> 1/2 and high Mach fail.
 """
 import math
+import os
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from parlbm.scene import scene_from_dict
 from parlbm.units import LatticeParams, assess
 
 COMM = MPI.COMM_SELF
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def periodic_box(size, tau, collision, U, les=None, **fluid):
@@ -287,3 +289,60 @@ def test_free_fall_of_a_cell_per_step_is_refused_or_stops_with_a_diagnosis():
     with pytest.raises(InstabilityError, match=r"instability at step (8|9|10)00 .*\|u\| = 0.4\d+ \(lattice; limit 0.4\)"):
         run.run()
     assert run.sim.step <= 1000  # measured: stopped at step 900 (free fall alone reaches 0.4 at step 1280)
+
+
+# -- coupled particles: density ratio 0.5 to 10, 3 to 30 cells across ------------------------
+
+def _coupled_sphere(ratio, d, steps):
+    """A sphere of density ratio x the liquid's and d cells across, at rest in the middle of
+    the closed tank of jobs/scenes/settling_sphere.toml (1 mm cells, tau 0.74; the tank 3 d
+    wide and 4 d tall, at least 12 x 12 x 16 cells), released: its vertical speed every 10 steps
+    (m/s), the run, and the inviscid start a = g (ratio - 1) / (ratio + 1/2) (buoyancy and
+    added mass; the viscous and history forces take over later)."""
+    from parlbm.scene import load_scene
+
+    rho_f, dx = 1260.0, 0.001
+    D = d * dx
+    L, H = max(3 * D, 0.012), max(4 * D, 0.016)
+    sets = [f"domain.size=[{L}, {L}, {H}]", f"particles.material[0].density={ratio * rho_f}",
+            f"particles.particle[0].diameter={D}", f"particles.particle[0].position=[{L / 2}, {L / 2}, {H / 2}]",
+            "time.end=1.0"]
+    run = Run(load_scene(os.path.join(REPO, "jobs", "scenes", "settling_sphere.toml"), sets), COMM, None,
+              progress=False)
+    vz = []
+    for _ in range(steps // 10):
+        run.run(10)
+        vz.append(float(run.granular.store.v[0, 2]))
+    a = 9.81 * (ratio - 1) / (ratio + 0.5)
+    return np.array(vz), run, a
+
+
+@pytest.mark.parametrize("ratio, low, high", [(0.5, 0.55, 0.65), (10.0, 0.91, 0.98)])
+def test_coupled_sphere_density_ratio_half_to_ten(ratio, low, high):
+    """A light sphere (0.5 of the liquid's density) rises, a heavy one (10) sinks, both stable;
+    their speed after 20 steps (2 ms) against the inviscid start a t: 0.598 of it for the
+    light one (the history force weighs most when the added mass dominates), 0.944 for the
+    heavy one (measured, d = 12 cells)."""
+    vz, run, a = _coupled_sphere(ratio, 12, 200)
+    assert np.isfinite(vz).all() and np.sign(vz[-1]) == -np.sign(a)
+    frac = vz[1] / (-a * 20 * run.sim.dt)
+    assert low < frac < high, frac
+    assert run.diagnostics()["max_velocity"] < 0.2  # m/s: the liquid stays slow (lattice u < 0.02)
+
+
+def test_coupled_sphere_3_to_30_cells_across():
+    """Twice the liquid's density. 30 cells across: after 20 steps it moves at 0.978 of the
+    inviscid start (viscous forces are slow on a large sphere; measured). 3 cells across: stable,
+    but under-resolved: it settles at 1.27 times the Stokes speed in a tank 4 diameters wide,
+    where the walls should slow it below it; `check` warns below 6 cells across."""
+    from parlbm.scene import load_scene
+
+    vz, run, a = _coupled_sphere(2.0, 30, 30)
+    frac = vz[1] / (-a * 20 * run.sim.dt)
+    assert np.isfinite(vz).all() and 0.95 < frac < 1.0, frac
+    vz, run, a = _coupled_sphere(2.0, 3, 200)
+    stokes = 2 / 9 * 1260.0 * 9.81 * 0.0015 ** 2 / 1.0
+    assert np.isfinite(vz).all() and 1.2 < -vz[-1] / stokes < 1.35, -vz[-1] / stokes
+    sc = load_scene(os.path.join(REPO, "jobs", "scenes", "settling_sphere.toml"), ["particles.particle[0].diameter=0.003"])
+    warned = [v.message for v in assess(LatticeParams.from_scene(sc), sc) if v.key == "particles"]
+    assert warned and "under-resolved" in warned[0]
