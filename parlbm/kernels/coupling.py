@@ -22,6 +22,7 @@ import numba
 import numpy as np
 
 from parlbm.flags import FLUID, INTERFACE, PARTICLE
+from parlbm.kernels.boundary import cell_moments
 from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
 
@@ -473,16 +474,7 @@ def covered_transfer(F, base, G, shape, lo, period, cells, cell_p, n, px, mass, 
         if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
             mass[t] = 0.0
             continue
-        rho = 0.0
-        jx = 0.0
-        jy = 0.0
-        jz = 0.0
-        for q in range(19):
-            f = F[base + q * G + x]
-            rho += f
-            jx += f * _C[q, 0]
-            jy += f * _C[q, 1]
-            jz += f * _C[q, 2]
+        rho, jx, jy, jz = cell_moments(F, base, G, x)
         mass[t] = rho
         p = cell_p[t]
         rx = _nearest(lo[0] + i + 0.5 - px[p, 0], period[0])
@@ -597,15 +589,7 @@ def refill(F, base, G, shape, lo, period, cells, cell_p, n, flag, stamp, epoch, 
         nux = nuy = nuz = nusq = 0.0
         use_neq = mode == REFILL_NEQ and best >= 0
         if use_neq:
-            jx = 0.0
-            jy = 0.0
-            jz = 0.0
-            for a in range(19):
-                f = F[base + a * G + best]
-                nrho += f
-                jx += f * _C[a, 0]
-                jy += f * _C[a, 1]
-                jz += f * _C[a, 2]
+            nrho, jx, jy, jz = cell_moments(F, base, G, best)
             nux = jx / nrho
             nuy = jy / nrho
             nuz = jz / nrho
