@@ -138,6 +138,20 @@ def collide_lines(G: int, dst: int, indent: str = "            ", rates=("omp", 
     return out
 
 
+def run_loop_lines(shape, src: int, dst: int, prefetch: bool, per_chunk=()) -> list[str]:
+    """Kernel body lines: threads over the chunks of runs, the runs of a chunk (`per_chunk`:
+    lines at the start of each chunk, 6-space indent), the next run's prefetch and the cells
+    n of the run (the body goes at 12-space indent). Shared by the constant-tau and the
+    rheology generators."""
+    L = ["    for c in numba.prange(chunk.shape[0] - 1):", *per_chunk,
+         "      for r in range(chunk[c], chunk[c + 1]):",
+         "        n0 = np.uint64(run_start[r])"]
+    if prefetch:
+        L.extend(next_run_prefetch_lines(shape, src, dst))
+    return L + ["        for t in range(np.uint64(run_len[r])):",
+                "            n = n0 + t"]
+
+
 def _stream_collide_src(name: str, shape, src: int, dst: int, prefetch: bool) -> str:
     """TRT (BGK when omm == omp) with Guo forcing of the body acceleration g (force rho*g).
 
@@ -154,14 +168,8 @@ def _stream_collide_src(name: str, shape, src: int, dst: int, prefetch: bool) ->
         '    Threads take chunks of runs [chunk[c], chunk[c+1]) holding about equal cell counts."""',
         "    sp = 1.0 - 0.5 * omp",
         "    sm = 1.0 - 0.5 * omm",
-        "    for c in numba.prange(chunk.shape[0] - 1):",
-        "      for r in range(chunk[c], chunk[c + 1]):",
-        "        n0 = np.uint64(run_start[r])",
     ]
-    if prefetch:
-        L.extend(next_run_prefetch_lines(shape, src, dst))
-    L += ["        for t in range(np.uint64(run_len[r])):",
-          "            n = n0 + t"]
+    L.extend(run_loop_lines(shape, src, dst, prefetch))
     L.extend(pull_and_moments_lines(shape, src))
     L.extend(collide_lines(G, dst))
     return "\n".join(L) + "\n"

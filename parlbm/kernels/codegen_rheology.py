@@ -26,7 +26,7 @@ from __future__ import annotations
 import hashlib
 import os
 
-from parlbm.kernels.codegen import collide_lines, load_generated, next_run_prefetch_lines, pull_and_moments_lines
+from parlbm.kernels.codegen import collide_lines, load_generated, pull_and_moments_lines, run_loop_lines
 from parlbm.lattice import C
 from parlbm import rheology as _rheology
 from parlbm.rheology import newton_modes
@@ -76,15 +76,8 @@ def _kernel_src(name: str, shape, src: int, dst: int, model: str, bgk: bool, les
         f"    K = params[{_rheology.P_K}]",
         f"    nidx = params[{_rheology.P_N}]",
         f"    cs2 = params[{_rheology.P_CS2}]",
-        "    for c in numba.prange(chunk.shape[0] - 1):",
-        "      cnt = 0",
-        "      for r in range(chunk[c], chunk[c + 1]):",
-        "        n0 = np.uint64(run_start[r])",
     ]
-    if prefetch:
-        L.extend(next_run_prefetch_lines(shape, src, dst))
-    L += ["        for t in range(np.uint64(run_len[r])):",
-          "            n = n0 + t"]
+    L.extend(run_loop_lines(shape, src, dst, prefetch, per_chunk=("      cnt = 0",)))
     a = L.append
     L.extend(pull_and_moments_lines(shape, src))
     # P = Pi^neq + (uF + Fu)/2
