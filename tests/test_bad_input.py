@@ -379,4 +379,6 @@ def test_bench_quick_is_quick(tmp_path):
     p = cli(["bench", "--quick", "--json", str(tmp_path / "b.json")], timeout=120)
     took = time.monotonic() - t
     assert p.returncode == 0, p.stderr[-2000:]
-    assert took < 30, f"bench --quick took {took:.1f} s"
+    # 5-13 s measured (13 s with other jobs on the 2 cores); the bound catches a quick mode that
+    # runs the full-size cases, not a slow machine
+    assert took < 60, f"bench --quick took {took:.1f} s"
