@@ -40,8 +40,9 @@ def _alltoallv(comm, parts, recv_counts):
     size = comm.Get_size()
     scount = np.array([len(p) for p in parts], np.int64)
     rcount = np.asarray(recv_counts, np.int64)
-    if max(scount.max(initial=0), rcount.max(initial=0)) >= 2**31:
-        raise NotImplementedError("redistribute: more than 2 GiB between two ranks in one message")
+    # Alltoallv takes int counts and displacements: above 2 GiB on any rank, point to point
+    if comm.allreduce(bool(max(scount.sum(), rcount.sum()) >= 2**31), op=MPI.LOR):
+        return _point_to_point(comm, parts, rcount)
     sdisp = np.concatenate([[0], np.cumsum(scount)[:-1]])
     rdisp = np.concatenate([[0], np.cumsum(rcount)[:-1]])
     sbuf = np.concatenate(parts) if scount.sum() else np.zeros(1, np.uint8)
@@ -49,6 +50,26 @@ def _alltoallv(comm, parts, recv_counts):
     comm.Alltoallv([sbuf, (scount.astype(np.int32), sdisp.astype(np.int32)), MPI.BYTE],
                    [rbuf, (rcount.astype(np.int32), rdisp.astype(np.int32)), MPI.BYTE])
     return [rbuf[int(rdisp[r]):int(rdisp[r] + rcount[r])] for r in range(size)]
+
+
+CHUNK = 1 << 30  # bytes per message of _point_to_point
+
+
+def _point_to_point(comm, parts, rcount):
+    """_alltoallv's result by Isend / Irecv in messages of at most CHUNK bytes."""
+    me = comm.Get_rank()
+    out = [np.empty(int(n), np.uint8) for n in rcount]
+    out[me][:] = parts[me]
+    reqs = []
+    for r in range(comm.Get_size()):
+        if r == me:
+            continue
+        for k, lo in enumerate(range(0, int(rcount[r]), CHUNK)):
+            reqs.append(comm.Irecv([out[r][lo:lo + CHUNK], MPI.BYTE], source=r, tag=900 + k))
+        for k, lo in enumerate(range(0, len(parts[r]), CHUNK)):
+            reqs.append(comm.Isend([parts[r][lo:lo + CHUNK], MPI.BYTE], dest=r, tag=900 + k))
+    MPI.Request.Waitall(reqs)
+    return out
 
 
 def redistribute_fields(comm, fields, old_grid, new_grid):
