@@ -22,7 +22,7 @@ import numba
 import numpy as np
 
 from parlbm.flags import FLUID, INTERFACE, PARTICLE
-from parlbm.kernels.boundary import cell_moments
+from parlbm.kernels.boundary import cell_density, cell_moments
 from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
 
@@ -517,10 +517,7 @@ def neighbour_density(F, base, G, shape, cells, n, flag, stamp, epoch, rho_field
             y = x + _C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz
             if not _usable(flag, stamp, epoch, y):
                 continue
-            rho = 0.0
-            for a in range(19):
-                rho += F[base + a * G + y]
-            rho_field[y] = rho
+            rho_field[y] = cell_density(F, base, G, y)
 
 
 REFILL_EQUILIBRIUM = 0
