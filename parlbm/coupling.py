@@ -115,6 +115,25 @@ class Coupling:
         self.book_uncovered = 0.0  # fluid mass created in uncovered cells
         self.book_links = 0.0      # fluid mass the moving links brought in
         self.book_links_fixed = 0  # the same in units of 2^-kernels.coupling.MASS_EXP (exact over ranks)
+        self.book_cells_fixed = 0  # uncovered minus covered cells' mass, in the same units (exact over ranks)
+        self.pending_fixed = 0  # of book_links_fixed: the last fill's links of fluid cells, not yet streamed
+        self._cov_f = np.zeros(64, dtype=np.uint8)
+        # free surface (attach_free_surface): off, the kernels get one-element stand-ins
+        self.fs = False
+        self.fs_mass = np.zeros(1)
+        self.fs_phi = np.zeros(1)
+        self.rho_ref = 0.0  # the pressure (as a density) the links' force is relative to
+
+    def attach_free_surface(self, mass, phi, rho_gas):
+        """From now on the particles move through a free surface (parlbm.freesurface): `mass`,
+        `phi` the flat tracked mass and fill of the ghosted block, `rho_gas` the gas density.
+        Covered interface and gas cells give what they hold, uncovered cells become gas,
+        interface or fluid (kernels.coupling.classify_uncovered), links of gas cells carry
+        nothing and forces are relative to the gas pressure. The caller exchanges flags, mass
+        and fill after each map and rebuilds the free surface's runs and lists. Local."""
+        self.fs = True
+        self.fs_mass, self.fs_phi = mass, phi
+        self.rho_ref = float(rho_gas)
 
     # -- set-up ------------------------------------------------------------------------
     def _alloc_particles(self, n):
@@ -223,13 +242,14 @@ class Coupling:
         self.surf_r = self._grow(self.surf_r, bound)
         self._cov = self._grow(self._cov, bound)
         self._cov_p = self._grow(self._cov_p, bound)
+        self._cov_f = self._grow(self._cov_f, bound)
         self._unc = self._grow(self._unc, self.n_cells + 1)
         self._unc_p = self._grow(self._unc_p, self.n_cells + 1)
         self.epoch += 1
         n_new, self.n_surf, n_cov, n_unc = kc.map_cells(
             cx, cr, cp, co, self.lo, self.dims, self.flag_flat, self.pid, self.stamp, self.epoch, self.cells,
             self.n_cells, self._new, self.surf, self.surf_ijk, self.surf_r, self._cov, self._cov_p, self._unc,
-            self._unc_p)
+            self._unc_p, self.fs, self._cov_f)
         self.cells, self._new = self._new, self.cells
         self.n_cells, self.n_cov, self.n_unc = n_new, n_cov, n_unc
         if n_unc and prev_ids is not None and self.ids is not None and not np.array_equal(prev_ids, self.ids):
@@ -241,7 +261,10 @@ class Coupling:
         self.acc_imp[:] = 0
         self.cov_mass = self._grow(self.cov_mass, n_cov)
         kc.covered_transfer(fl.F, base, self.G, self.dims, self.lo, self.period, self._cov, self._cov_p, n_cov,
-                            self.px, self.cov_mass, self.imp_force, self.imp_torque, self.acc_imp)
+                            self.px, self.cov_mass, self.imp_force, self.imp_torque, self.acc_imp, self.fs, self._cov_f,
+                            self.fs_mass, self.fs_phi)
+        if self.fs:
+            kc.classify_uncovered(self.dims, self._unc, n_unc, self.flag_flat, self.stamp, self.epoch, self.fs_phi)
         # uncovered cells: neighbour densities, their ghosts, refill
         kc.neighbour_density(fl.F, base, self.G, self.dims, self._unc, n_unc, self.flag_flat, self.stamp,
                              self.epoch, self.rho_flat)
@@ -249,9 +272,14 @@ class Coupling:
         self.unc_mass = self._grow(self.unc_mass, n_unc)
         kc.refill(fl.F, base, self.G, self.dims, self.lo, self.period, self._unc, self._unc_p, n_unc,
                   self.flag_flat, self.stamp, self.epoch, self.rho_flat, self.px, self.pv, self.pw,
-                  self.refill_mode, self.unc_mass, self.imp_force, self.imp_torque, self.acc_imp)
+                  self.refill_mode, self.unc_mass, self.imp_force, self.imp_torque, self.acc_imp, self.fs,
+                  self.fs_mass, self.fs_phi)
         self.book_covered += float(np.sum(self.cov_mass[:n_cov]))
         self.book_uncovered += float(np.sum(self.unc_mass[:n_unc]))
+        scale = 2.0 ** kc.MASS_EXP  # each cell's mass rounded: a sum over ranks in any order is exact
+        with np.errstate(invalid="ignore"):  # NaN in a run blowing up (the stability check stops it)
+            self.book_cells_fixed += int(np.rint(self.unc_mass[:n_unc] * scale).astype(np.int64).sum()) - \
+                int(np.rint(self.cov_mass[:n_cov] * scale).astype(np.int64).sum())
         # links: the same as the last map's when no cell changed and the surface cells are the
         # same list (a link is a fluid cell, a direction and an index into that list)
         same = (n_cov + n_unc == 0 and self._surf_prev is not None and self._surf_prev.size == self.n_surf
@@ -271,11 +299,11 @@ class Coupling:
 
     def _build_links(self):
         m, nm = kc.build_links(self.surf, self.surf_ijk, self.n_surf, self.flag_flat, self.pid, self.dims,
-                               self.link_x, self.link_q, self.link_t, self.miss_t, self.miss_q)
+                               self.link_x, self.link_q, self.link_t, self.miss_t, self.miss_q, self.fs)
         if m > self.link_x.shape[0] or nm > self.miss_t.shape[0]:
             self._alloc_links(max(m, 2 * self.link_x.shape[0]), max(nm, 2 * self.miss_t.shape[0]))
             m, nm = kc.build_links(self.surf, self.surf_ijk, self.n_surf, self.flag_flat, self.pid, self.dims,
-                                   self.link_x, self.link_q, self.link_t, self.miss_t, self.miss_q)
+                                   self.link_x, self.link_q, self.link_t, self.miss_t, self.miss_q, self.fs)
         self.n_miss = nm
         return m
 
@@ -288,11 +316,13 @@ class Coupling:
         fluid.prepare (its halo exchange writes ghost slots), and compute the links' force and
         torque in the same pass (kernels.coupling.fill_and_force). Books the links' mass. Local."""
         fl = self.fluid
-        dm, hi, lo = kc.fill_and_force(fl.F, fl.parity * Q * self.G, self.G, self.dims, *self._link_args(),
-                                       self.rho_wall, self.galilean, self.force, self.torque, self.acc_link)
+        dm, hi, lo, phi_, plo = kc.fill_and_force(fl.F, fl.parity * Q * self.G, self.G, self.dims, *self._link_args(),
+                                                  self.rho_wall, self.galilean, self.force, self.torque, self.acc_link,
+                                                  self.fs, self.flag_flat, self.rho_ref, self.fs_mass, self.fs_phi)
         kc.missing_faces(self.miss_t, self.miss_q, self.n_miss, self.surf, self.surf_r, self.pid, self.acc_link)
         self.book_links += dm
         self.book_links_fixed += (int(hi) << 26) + int(lo)
+        self.pending_fixed = (int(phi_) << 26) + int(plo)
 
     def forces(self):
         """(force, torque), (n, 3) each: the hydrodynamic force and torque (about the centre) on
@@ -301,7 +331,7 @@ class Coupling:
         lattice units (momentum per step), with the contact patches at the particle's mean
         link pressure (corrected). Ghost rows hold this rank's part for the owner; a run sums
         forces_fixed over the ranks instead (parlbm.phases.CouplingPhase). Local."""
-        return self.corrected(self.fixed_value(self.forces_fixed()))
+        return self.corrected(self.fixed_value(self.forces_fixed()), self.rho_ref)
 
     def forces_fixed(self):
         """The sums of fill_and_force's components (kernels.coupling.fill_and_force) in fixed
@@ -320,7 +350,7 @@ class Coupling:
                                                                                       -kc.FORCE_EXP)
 
     @staticmethod
-    def corrected(v):
+    def corrected(v, rho_ref=0.0):
         """(force, torque), (n, 3) each, from the sums v (n, NC) of a particle's links over all
         ranks (fixed_value). The momentum exchange carries the fluid's absolute pressure rho / 3
         on every link; over a closed surface it cancels, but a particle touching a wall or
@@ -330,10 +360,12 @@ class Coupling:
         rho_m sum w_q c_qb, torque - 2 rho_m sum w_q r x c_qb, rho_m = sum (f_in + f_out) / 2 /
         sum w_q. Nothing changes for a particle with its whole surface in the fluid: the force
         sum is exactly zero in fixed point, the torque sum to round-off (the lever arms of
-        neighbouring cells are rounded apart)."""
+        neighbouring cells are rounded apart). With a free surface the links' force is relative
+        to the gas pressure rho_ref / 3, and so is the patches' (rho_m - rho_ref); a particle
+        without liquid links gets no patch force."""
         v = np.asarray(v)
         w = v[:, 13]
-        rho_m = np.divide(v[:, 12], w, out=np.zeros_like(w), where=w > 0)[:, None]
+        rho_m = np.divide(v[:, 12], w, out=np.full_like(w, rho_ref), where=w > 0)[:, None] - rho_ref
         return v[:, 0:3] - 2.0 * rho_m * v[:, 6:9], v[:, 3:6] - 2.0 * rho_m * v[:, 9:12]
 
     def link_forces(self):

@@ -631,7 +631,7 @@ class CouplingPhase(Phase):
     the walls, into Granular.hydro_force / hydro_torque)."""
 
     name = "coupling"
-    columns = ("hydro_force_x", "hydro_force_y", "hydro_force_z")
+    columns = ("hydro_force_x", "hydro_force_y", "hydro_force_z", "coupling_mass_in")
     HYDRO = "averaged"  # or "held"
     LUBRICATION = True
     REFILL = "equilibrium"  # of the uncovered cells (parlbm.coupling.Coupling; "neq" measured, see the class doc)
@@ -654,11 +654,17 @@ class CouplingPhase(Phase):
 
         self.run = run
         self.fluid = fluid_phase.fluid
+        self.surface = fluid_phase.surface.fs if fluid_phase.surface is not None else None
         self.granular_phase = granular_phase
         g = self.granular = granular_phase.granular
         p = run.units
         self.dx, self.dt = p.dx, p.dt
         self.cp = Coupling(self.fluid, g.shapes, refill=self.REFILL, impulse=self.IMPULSE)
+        if self.surface is not None:
+            from parlbm.freesurface import RHO_GAS
+
+            fs = self.surface
+            self.cp.attach_free_surface(fs.flat["mass"], fs.flat["phi"], RHO_GAS)
         granular_phase.substeps = g.substeps(p.dt)
         s = g.store
         sh = g.shapes
@@ -687,13 +693,19 @@ class CouplingPhase(Phase):
         self.substeps = granular_phase.substeps
         # the particles of the initial state on the lattice
         self._map()
+        self._surface_after_map()
         self.fluid.prepare()
         self.cp.fill()
 
     # -- time step -----------------------------------------------------------------------
     def pieces(self):
         cp = self.cp
-        return {"map": [Piece("coupling: map", self._map)],
+        # with a free surface the ghosts' flags, mass and fill of the cells the map changed
+        # are the owners' before the conversions read them (the runs and interface lists are
+        # rebuilt by the free surface's last piece)
+        fs = self.surface
+        after = (fs.h_flag, fs.h_mass, fs.h_phi) if fs is not None else ()
+        return {"map": [Piece("coupling: map", self._map, after)],
                 "boundaries": [Piece("coupling: moving links", cp.fill)],
                 "forces": [Piece("coupling: force sums, lubrication", self._forces)]}
 
@@ -731,8 +743,17 @@ class CouplingPhase(Phase):
         m = self._gather() if rows is None else rows
         changed = self.cp.map(m["xl"], m["q"], m["v"], m["w"], m["shape"], m["radius"], m["id"])
         self.mapped = m
-        if changed or rows is not None:
+        if (changed or rows is not None) and self.surface is None:
             self.fluid.rebuild_runs()
+
+    def _surface_after_map(self):
+        """Outside the time step (set-up, restart): the ghosts of what the map changed, and
+        the free surface's runs and lists. Collective."""
+        fs = self.surface
+        if fs is not None:
+            for h in (fs.h_flag, fs.h_mass, fs.h_phi):
+                h.exchange()
+            fs.rebuild()
 
     def _forces(self):
         """Hydrodynamic force and torque on the owned particles (SI) into the DEM. Collective."""
@@ -744,7 +765,7 @@ class CouplingPhase(Phase):
         own = self.rows < n
         tot = g.mig.return_sums(g.store.id[:n], self.rows[own], terms[own], self.ghost_ids, self.rows[~own] - n,
                                 terms[~own]) if g.mig.peers else self._own_sums(terms, self.rows, n)
-        force, torque = cp.corrected(cp.fixed_value(tot))
+        force, torque = cp.corrected(cp.fixed_value(tot), cp.rho_ref)
         if self.HYDRO == "averaged":
             raw = np.hstack([force, torque])
             used = self._average(g.store.id[:n], raw)
@@ -795,7 +816,22 @@ class CouplingPhase(Phase):
         from parlbm.diagnostics import exact_sum
 
         hf = self.granular.hydro_force
-        return {f"hydro_force_{a}": exact_sum(self.run.comm, hf[:, k]) for k, a in enumerate("xyz")}
+        out = {f"hydro_force_{a}": exact_sum(self.run.comm, hf[:, k]) for k, a in enumerate("xyz")}
+        p = self.run.units
+        out["coupling_mass_in"] = self.mass_in() * p.density * p.dx**3
+        return out
+
+    def mass_in(self):
+        """The fluid mass (lattice) the coupling added since the start of the run: cells
+        uncovered minus cells covered (the particles of the set-up included) plus what the
+        moving links brought in (into fluid cells: what they streamed; the last fill's links
+        arrive at the next stream-collide); exact fixed-point sums, the same on any decomposition.
+        fluid_mass - this is constant to round-off. Collective."""
+        from parlbm.kernels.coupling import MASS_EXP
+
+        cp = self.cp
+        total = sum(self.run.comm.allgather(cp.book_cells_fixed + cp.book_links_fixed - cp.pending_fixed))
+        return math.ldexp(float(total), -MASS_EXP)
 
     def state(self):
         """The particles as the last map took them (owned rows; lattice units): the flags,
@@ -804,6 +840,11 @@ class CouplingPhase(Phase):
         m, s = self.mapped, self.granular.store
         own = self.rows < s.n
         st = {"coupling/mapped": ("particles", {k: np.ascontiguousarray(v[own]) for k, v in m.items()})}
+        # the mass book (mass_in), one row per rank as two int64 words
+        book = self.cp.book_cells_fixed + self.cp.book_links_fixed
+        st["coupling/mass_book"] = ("particles", {"id": np.array([self.run.comm.Get_rank()]),
+                                                  "book_hi": np.array([book >> 62], np.int64),
+                                                  "book_lo": np.array([book & (2**62 - 1)], np.int64)})
         if self.HYDRO == "averaged":  # the owned particles' (a book: every rank reads them all)
             ids = s.id[:s.n]
             if self.prev_ids is None:
@@ -822,7 +863,9 @@ class CouplingPhase(Phase):
         """Clear the particle cells, then map the particles of the checkpoint (every rank reads
         them all) onto the loaded populations: the flags, cells, links and runs of the step the
         checkpoint was written at. Collective."""
-        fl, cp = self.fluid, self.cp
+        fl, cp, fs = self.fluid, self.cp, self.surface
+        # with a free surface the checkpoint's flags, mass and fill are already the map's
+        saved = (fl.flag.copy(), fs.mass.copy(), fs.phi.copy()) if fs is not None else None
         fl.flag[fl.flag == boundaries.PARTICLE] = boundaries.FLUID
         cp.pid[:] = -1
         cp.n_cells = 0
@@ -830,6 +873,14 @@ class CouplingPhase(Phase):
         order = np.argsort(cols["id"], kind="stable")
         rows = {k: np.ascontiguousarray(np.asarray(v)[order]) for k, v in cols.items()}
         self._map(rows)
+        if saved is not None:
+            fl.flag[...], fs.mass[...], fs.phi[...] = saved
+            fs.rebuild()
+        cp.book_cells_fixed, cp.book_links_fixed = 0, 0
+        if "coupling/mass_book" in state:  # the total goes to rank 0
+            rec = state["coupling/mass_book"][1]
+            total = sum((int(h) << 62) + int(lo) for h, lo in zip(rec["book_hi"], rec["book_lo"]))
+            cp.book_cells_fixed = total if self.run.comm.Get_rank() == 0 else 0
         s = self.granular.store
         ids = s.id[:s.n]
         at = np.searchsorted(ids[np.argsort(ids)], rows["id"]) if s.n else np.zeros(len(rows["id"]), np.int64)
@@ -847,14 +898,19 @@ class CouplingPhase(Phase):
     def restored(self):
         """After the fluid's halo exchange and wall links: the moving links. Collective."""
         book = (self.cp.book_links, self.cp.book_links_fixed)
+        # the checkpoint's interface masses already hold what the links bring (fill adds it)
+        mass = self.surface.mass.copy() if self.surface is not None else None
         self.cp.fill()
         self.cp.book_links, self.cp.book_links_fixed = book
+        if mass is not None:
+            self.surface.mass[...] = mass
 
     def kernels(self):
         from parlbm.kernels import coupling as kc
 
         return [], [kc.map_cells, kc.build_links, kc.fill_and_force, kc.missing_faces, kc.covered_transfer,
-                    kc.neighbour_density, kc.refill, kc.lubrication_pairs, kc.lubrication_walls]
+                    kc.neighbour_density, kc.refill, kc.lubrication_pairs, kc.lubrication_walls]\
+            + ([kc.classify_uncovered] if self.surface is not None else [])
 
     def info(self):
         return {"dem_substeps": self.substeps}
@@ -864,8 +920,6 @@ class CouplingPhase(Phase):
 
 
 NOTHING_TO_SIMULATE = "the scene has neither [fluid] nor [particles]: nothing to simulate"
-FREE_SURFACE_PARTICLES = ("particles in a free-surface flow ([[fluid.fill]] regions with [particles]) are not "
-                          "available yet: the coupling runs with a domain full of liquid (no [[fluid.fill]])")
 
 
 def unsupported(scene):
@@ -875,8 +929,6 @@ def unsupported(scene):
 
     if scene.fluid is None and not scene.has_particles:
         return UserError(NOTHING_TO_SIMULATE)
-    if scene.fluid is not None and scene.has_particles and scene.fluid.fill:
-        return UserError(FREE_SURFACE_PARTICLES)
     return None
 
 
@@ -897,10 +949,6 @@ def build(run):
         granular = GranularPhase(run)
         phases.append(granular)
         if scene.fluid is not None:
-            if any(isinstance(ph, FreeSurfacePhase) for ph in phases):
-                from parlbm.errors import UserError
-
-                raise UserError(FREE_SURFACE_PARTICLES)
             # after the fluid's phases: its pieces in the slots "map", "boundaries" (after the
             # fluid's halo exchange and wall links) and "forces"
             phases.append(CouplingPhase(run, fluid, granular))

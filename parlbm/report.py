@@ -300,6 +300,19 @@ def make_report(run_dir, out_dir=None):
             ax.legend(fontsize=8, loc="best")
         fig.suptitle(f"{d.resolve().name}: obstacle forces")
         _save(plt, fig, out / "obstacle_forces.png", plots)
+        shares = [n for n in force_names if f"obstacle.{n}.grain_force_x" in cols]
+        if shares:  # a fluid and grains: the grains' contacts are a part of the total
+            lines += ["", "The grains' contact share of the force along the flow (force_x): at the peak of the "
+                      "total, and static (mean of the same rows).", "",
+                      "| obstacle | grains at the peak (N) | share | grains static (N) | share |", "|---|---|---|---|---|"]
+            for n in shares:
+                tot, gr = cols[f"obstacle.{n}.force_x"], cols[f"obstacle.{n}.grain_force_x"]
+                i, pk = peak(tot)
+                st, gst = static(tot), static(gr)
+                gpk = float(gr[i]) if i is not None else math.nan
+                numbers[f"{n}.grain_x.at_peak"], numbers[f"{n}.grain_x.static"] = gpk, gst
+                frac = (lambda a, b: f"{a / b:.0%}" if b and math.isfinite(a) and math.isfinite(b) else "n/a")
+                lines.append(f"| {n} | {_fmt(gpk)} | {frac(gpk, pk)} | {_fmt(gst)} | {frac(gst, st)} |")
     lines.append("")
 
     # ---- front position and speed
@@ -425,13 +438,20 @@ def make_report(run_dir, out_dir=None):
         inflow = float(cols["boundary_mass_in"][-1]) if "boundary_mass_in" in cols else 0.0
         inflow = inflow if math.isfinite(inflow) else 0.0
         numbers.update(fluid_mass_first=m0, fluid_mass_last=m1, boundary_mass_in=inflow)
+        c = cols.get("coupling_mass_in")
+        coupled = c is not None and np.isfinite(c[[0, -1]]).all()
+        moved = float(c[-1] - c[0]) if coupled else 0.0  # the grains' cells and moving links since the first row
         rel = (m1 - m0) / m0 if m0 else math.nan
-        err = (m1 - m0 - inflow) / m0 if m0 else math.nan
-        numbers.update(mass_relative_change=rel, mass_balance_error=err)
+        err = (m1 - m0 - inflow - moved) / m0 if m0 else math.nan
+        numbers.update(mass_relative_change=rel, mass_balance_error=err, coupling_mass_in=moved)
         lines.append(f"- fluid_mass first: {_fmt(m0, 'kg')}, last: {_fmt(m1, 'kg')}")
         lines.append(f"- boundary_mass_in (net inflow through the boundaries, last row): {_fmt(inflow, 'kg')}")
+        if coupled:
+            lines.append(f"- coupling_mass_in (liquid the grains displaced and gave back, last - first row): "
+                         f"{_fmt(moved, 'kg')}")
         lines.append(f"- relative change (last - first) / first: {_fmt(rel)}")
-        lines.append(f"- balance error (last - first - inflow) / first: {_fmt(err)}")
+        what = "inflow - coupling" if coupled else "inflow"
+        lines.append(f"- balance error (last - first - {what}) / first: {_fmt(err)}")
     else:
         lines.append("No fluid mass: the run has no fluid (or series.csv is missing).")
     lines.append("")

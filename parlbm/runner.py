@@ -227,12 +227,24 @@ class Run:
                     "wall_seconds": now - self.sim.wall_start if self.sim.wall_start else 0.0})
         if self._balanced():
             row["rebalance_count"] = self.rebalance_count
-        forces = [f for f in (ph.obstacle_forces() for ph in self.phases) if f is not None]
+        by_phase = [(ph, ph.obstacle_forces()) for ph in self.phases]
+        forces = [f for _, f in by_phase if f is not None]
         total = sum(forces[1:], forces[0]) if forces else np.zeros((0, 3))
+        grains = next((f for ph, f in by_phase if ph.name == "granular" and f is not None), None)
         for o, obst in enumerate(self.scene.obstacles):
             for a, ax in enumerate("xyz"):
                 row[f"obstacle.{obst.name}.force_{ax}"] = float(total[o, a])
+            if grains is not None and len(forces) > 1:  # the grains' contacts, a part of the total
+                for a, ax in enumerate("xyz"):
+                    row[f"obstacle.{obst.name}.grain_force_{ax}"] = float(grains[o, a])
         return row
+
+    def obstacle_columns(self):
+        """The obstacle force columns of series.csv: the total force (N) on each named obstacle
+        and, with a fluid and grains, the grains' contact share of it."""
+        both = self.scene.fluid is not None and self.scene.has_particles
+        return [f"obstacle.{o.name}.{kind}_{a}" for o in self.scene.obstacles
+                for kind in (("force", "grain_force") if both else ("force",)) for a in "xyz"]
 
     def series_columns(self):
         balance = ["rebalance_count"] if self._balanced() else []
@@ -283,7 +295,7 @@ class Run:
         comm.Barrier()
         self._run_info = info
         output.write_run_json(comm, self.out_dir, info)
-        cols = series_columns + [f"obstacle.{o.name}.force_{a}" for o in self.scene.obstacles for a in "xyz"]
+        cols = series_columns + self.obstacle_columns()
         self.series = output.SeriesWriter(comm, self.out_dir, cols)
         self.snapshots = self._snapshot_writer()
         self._add_output_schedules()
@@ -507,4 +519,10 @@ def main_run(args) -> int:
         return 0
     if comm.Get_rank() == 0 and not args.quiet:
         print(f"done: {run.sim.step} steps, output in {out}", flush=True)
+    if scene.output.report and comm.Get_rank() == 0:  # output.report: the plots and summary of the run
+        from parlbm.report import make_report
+
+        res = make_report(out)
+        if not args.quiet:
+            print(f"report: {res['dir']}/summary.md and {len(res['plots'])} plot(s)", flush=True)
     return 0

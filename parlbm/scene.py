@@ -239,6 +239,7 @@ class Output:
     precision: str = "float64"
     compression: str = "none"
     compression_level: int = 4
+    report: bool = False  # write DIR/report/ (parlbm.report) at the end of the run
 
     def region_cells(self, dx: float, shape) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """Global cell box [lo, hi) of the cells whose centres lie in output.region (all
@@ -745,7 +746,7 @@ def _particles(root, dom: Domain) -> Particles | None:
 def _output(root, dom: Domain, time: Time, has_fluid: bool, has_particles: bool) -> Output:
     o = _table(root, "", "output", {})
     _keys(o, "output", ("every", "fields", "particles", "checkpoint_every", "series_every", "region",
-                        "stride", "precision", "compression", "compression_level"))
+                        "stride", "precision", "compression", "compression_level", "report"))
     every = _num(o, "output", "every", time.end / 10, gt=0)
     default_fields = ["fill", "flag", "velocity", "density"] if has_fluid else ["flag"]
     fields = _choice_list(o, "output", "fields", default_fields, OUTPUT_FIELDS)
@@ -783,7 +784,8 @@ def _output(root, dom: Domain, time: Time, has_fluid: bool, has_particles: bool)
                   series_every=_num(o, "output", "series_every", None, gt=0), region=region,
                   stride=_int(o, "output", "stride", 1, ge=1),
                   precision=_str(o, "output", "precision", "float64", choices=PRECISIONS),
-                  compression=compression, compression_level=4 if level is None else level)
+                  compression=compression, compression_level=4 if level is None else level,
+                  report=_bool(o, "output", "report", False))
 
 
 def _parallel(root) -> Parallel:

@@ -52,7 +52,7 @@ SAMPLES = [
                      {"name": "s", "shape": "sphere", "center": [0.08, 0.02, 0.08], "radius": 0.005}],
         "output": {"every": 0.1, "fields": ["fill", "velocity"], "particles": False, "checkpoint_every": 0.5,
                    "series_every": 0.01, "region": {"shape": "box", "min": [0, 0, 0], "max": [0.05, 0.05, 0.05]},
-                   "stride": 2, "precision": "float32", "compression": "gzip", "compression_level": 5},
+                   "stride": 2, "precision": "float32", "compression": "gzip", "compression_level": 5, "report": False},
         "parallel": {"grid": [1, 1, 1], "balance": {"every": 100, "threshold": 1.2}},
         "numerics": {"precision": "float32"},
     },
@@ -210,6 +210,8 @@ META = {
     "output.precision": ("", "precision of the float fields in snapshots"),
     "output.compression": ("", "snapshot compression (chunked, shuffle + gzip)"),
     "output.compression_level": ("", "gzip level", {"default": "4", "rule": 'must be <= 9; needs compression = "gzip"'}),
+    "output.report": ("", "write DIR/report/ (plots and summary.md, as `parlbm report DIR`) when the run ends",
+                      {"default": "false"}),
     "parallel.grid": ("", 'process grid: "auto" (slabs along the longest axis) or [px, py, pz]',
                       {"type": 'string or [int, int, int]', "rule": '"auto" or 3 positive integers; '
                                                                    'their product must be the rank count'}),

@@ -64,30 +64,15 @@ def test_override_makes_unstable_in_process(capsys):
 
 
 def test_check_refuses_what_run_refuses(tmp_path):
-    """A scene that `run` cannot run (here [[fluid.fill]] with [particles]: no coupling with a
-    free surface yet) gets the same refusal from `check`, not "verdict: stable": exit 2 and the
-    same one-line message."""
-    text = (SCENES / "stable.toml").read_text() + """
-[particles]
-[[particles.material]]
-name = "grain"
-density = 2500.0
-young_modulus = 1.0e6
-poisson_ratio = 0.3
-restitution = 0.5
-friction = 0.5
-
-[[particles.particle]]
-position = [0.005, 0.005, 0.005]
-diameter = 0.002
-material = "grain"
-"""
-    scene = tmp_path / "coupled.toml"
-    scene.write_text(text)
+    """A scene that `run` cannot run (here neither [fluid] nor [particles]) gets the same
+    refusal from `check`, not "verdict: stable": exit 2 and the same one-line message."""
+    scene = tmp_path / "empty.toml"
+    scene.write_text('name = "empty"\n[domain]\nsize = [0.01, 0.01, 0.01]\ndx = 0.001\n'
+                     '[time]\nend = 0.01\ndt = 0.001\n')
     c = check(scene)
     r = subprocess.run([sys.executable, "-m", "parlbm", "run", str(scene), "--out", str(tmp_path / "out")],
                        capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert c.returncode == r.returncode == 2, (c.stdout, c.stderr, r.stderr)
     assert "verdict: stable" not in c.stdout
-    msg = "particles in a free-surface flow ([[fluid.fill]] regions with [particles]) are not available yet"
+    msg = "the scene has neither [fluid] nor [particles]: nothing to simulate"
     assert msg in c.stderr and msg in r.stderr

@@ -243,9 +243,13 @@ def restart_in_process(comm, tmp_path, case="fluid", drop=None, monkeypatch=None
     b = build(comm, tmp_path / "b", sets, scene)
     assert read_checkpoint(a.last_checkpoint[1], b) == n
     b.run(n)
-    # the mass budget too: with open faces, what came in is state that no field shows
-    return ({**ref.fields(), "boundary_mass_in": np.array(ref.diagnostics()["boundary_mass_in"])},
-            {**b.fields(), "boundary_mass_in": np.array(b.diagnostics()["boundary_mass_in"])})
+    # the mass budgets too: what came in through open faces and through the coupling is
+    # state that no field shows
+    def budgets(run):
+        row = run.diagnostics()
+        return {k: np.array(row[k]) for k in ("boundary_mass_in", "coupling_mass_in") if k in row}
+
+    return {**ref.fields(), **budgets(ref)}, {**b.fields(), **budgets(b)}
 
 
 @pytest.mark.parametrize("case", list(SCENES))

@@ -157,7 +157,7 @@ def test_block_edge_two_blocks():
         # periodic y and z images are not needed here: the sphere stays inside along them
         kc.map_cells(x, r, np.array([0]), np.zeros((1, 3)), (sub.start - 1).astype(float), shape, flag, pid,
                      np.zeros(G, np.int64), 1, buf[0], 0, buf[1], buf[2], np.zeros((4000, 3), np.int64),
-                     np.zeros((4000, 3)), *buf[3:])
+                     np.zeros((4000, 3)), *buf[3:], False, np.zeros(4000, np.uint8))
         return sub, flag.reshape(tuple(shape), order="F")
 
     one, f1 = mapped(0, 1)

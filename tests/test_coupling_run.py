@@ -22,7 +22,7 @@ import pytest
 from mpi4py import MPI
 
 from parlbm import phases
-from parlbm.errors import InstabilityError, UserError
+from parlbm.errors import InstabilityError
 from parlbm.runner import Run
 from parlbm.scene import load_scene
 
@@ -99,17 +99,6 @@ def scene_file(text, name):
 
 def make(path, sets=()):
     return Run(load_scene(path, list(sets)), MPI.COMM_SELF, None, progress=False)
-
-
-def test_free_surface_with_particles_is_refused():
-    particles = ('particles={material=[{name="g", density=2000.0, young_modulus=1e6, poisson_ratio=0.3, '
-                 'restitution=0.3, friction=0.3}], particle=[{position=[0.05, 0.004, 0.05], diameter=0.006, '
-                 'material="g"}]}')
-    scene = load_scene(os.path.join(REPO, "jobs", "scenes", "dam_break.toml"), [particles])
-    refusal = phases.unsupported(scene)
-    assert isinstance(refusal, UserError) and "free-surface" in str(refusal)
-    with pytest.raises(UserError, match="free-surface"):
-        Run(scene, MPI.COMM_SELF, None, progress=False)
 
 
 def test_coupled_run_parts():

@@ -86,7 +86,7 @@ CASES = [
     ([("particles.material[0].colour", "grey")], 'scene error: particles.material[0].colour = "grey": unknown key '
      "(allowed: name, density, young_modulus, poisson_ratio, restitution, friction)"),
     ([("output.format", "vtk")], 'scene error: output.format = "vtk": unknown key (allowed: every, fields, particles, '
-     "checkpoint_every, series_every, region, stride, precision, compression, compression_level)"),
+     "checkpoint_every, series_every, region, stride, precision, compression, compression_level, report)"),
     # missing required keys
     ([("domain.dx", DELETE)], "scene error: domain.dx: required key is missing"),
     ([("domain.size", DELETE)], "scene error: domain.size: required key is missing"),

@@ -32,7 +32,7 @@ for n in 2 3; do
     threads=$(( CORES / n )); (( threads < 1 )) && threads=1
     echo "== MPI tests on $n ranks ($MARK), NUMBA_NUM_THREADS=$threads"
     # timeout: a rank that dies before MPI starts can hang the others (SETUP-NOTES).
-    NUMBA_NUM_THREADS=$threads MPIEXEC_TIMEOUT=900 timeout -k 10 960 \
+    NUMBA_NUM_THREADS=$threads MPIEXEC_TIMEOUT=1500 timeout -k 10 1560 \
         "$MPIEXEC" -n "$n" "$PY" -m pytest -q -m "mpi and ($MARK)" --with-mpi tests/mpi \
         -p no:cacheprovider --timeout=800 --timeout-method=thread \
         --junitxml="$REPORTS/mpi$n-rankRANK.xml" || { echo "MPI tests on $n ranks failed"; exit 1; }

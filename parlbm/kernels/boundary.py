@@ -77,7 +77,8 @@ def own_velocity(F, base, G, x, gx, gy, gz):
 
 @numba.njit(inline="always")
 def _fill_near(flag, phi, y, own):
-    return own if flag[y] == SOLID else phi[y]  # a solid neighbour counts as the cell's own fill
+    # a solid or particle neighbour counts as the cell's own fill
+    return own if flag[y] == SOLID or flag[y] == PARTICLE else phi[y]
 
 
 # surface_plane, gas_link_density and gas_link are called at each of the 18 links of the

@@ -21,7 +21,7 @@ import math
 import numba
 import numpy as np
 
-from parlbm.flags import FLUID, INTERFACE, PARTICLE
+from parlbm.flags import FLUID, GAS, INTERFACE, PARTICLE
 from parlbm.kernels.boundary import cell_density, cell_moments
 from parlbm.kernels.prefetch import prefetch_read, prefetch_write
 from parlbm.lattice import C, OPPOSITE, W
@@ -61,7 +61,7 @@ def _surface_velocity(p, bx, by, bz, px, pv, pw, period):
 
 @numba.njit(cache=True)
 def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_old,
-              new_cells, surf_cells, surf_ijk, surf_r, cov_cells, cov_p, unc_cells, unc_p):
+              new_cells, surf_cells, surf_ijk, surf_r, cov_cells, cov_p, unc_cells, unc_p, fs, cov_f):
     """Mark the cells of the ghosted block whose centre lies strictly inside a component sphere.
 
     Reads: cx (m, 3) component centres (global lattice coordinates; periodic images are
@@ -116,7 +116,7 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
                     if stamp[x] == epoch:
                         continue
                     f = flag[x]
-                    if f != FLUID and f != PARTICLE:
+                    if f != FLUID and f != PARTICLE and not (fs and (f == INTERFACE or f == GAS)):
                         continue
                     stamp[x] = epoch
                     new_cells[n_new] = x
@@ -130,9 +130,10 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
                         surf_r[n_surf, 1] = dy + co[c, 1]
                         surf_r[n_surf, 2] = dz + co[c, 2]
                         n_surf += 1
-                    if f == FLUID:
+                    if f != PARTICLE:
                         cov_cells[n_cov] = x
                         cov_p[n_cov] = p
+                        cov_f[n_cov] = f
                         n_cov += 1
                         flag[x] = PARTICLE
                     pid[x] = p
@@ -150,10 +151,12 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
 
 
 @numba.njit(cache=True)
-def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link_t, miss_t, miss_q):
+def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link_t, miss_t, miss_q, fs):
     """Moving bounce-back links: for each direction q and particle cell y = cells[t] (the
     surface cells of map_cells, with their local (i, j, k)) whose cell x = y + c_q is an
-    interior FLUID or INTERFACE cell, the link (x, q, t): x pulls q from the particle slot
+    interior FLUID or INTERFACE cell (with a free surface, `fs`, also a GAS cell: the surface
+    moves past a particle without a change of its cells, and fill_and_force skips the links
+    of the cells that are gas at each step), the link (x, q, t): x pulls q from the particle slot
     (q, y). Order: q, then the cells in list order (so that the fill and the force read each
     population array in about increasing cell order). A link is 13 bytes (x int64, q int8,
     t int32): the particle, lever arm and wall velocity come from the cell t (link_geometry).
@@ -184,11 +187,11 @@ def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link
                 if i < 0 or i > nx - 1 or j < 0 or j > ny - 1 or k < 0 or k > nz - 1:
                     continue
                 f = flag[x]
-                if f == FLUID or f == INTERFACE:
+                if f == FLUID or f == INTERFACE or (fs and f == GAS):
                     continue  # another block's link
             else:
                 f = flag[x]
-                if f == FLUID or f == INTERFACE:
+                if f == FLUID or f == INTERFACE or (fs and f == GAS):
                     if m < cap:
                         link_x[m] = x
                         link_q[m] = q
@@ -300,9 +303,11 @@ def link_forces(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_
 
 
 @numba.njit(inline="always")
-def _link_force(q, fin, fout, ux, uy, uz, galilean):
+def _link_force(q, fin, fout, ux, uy, uz, galilean, rho_ref):
+    """The momentum exchange of one link (link_forces), relative to the pressure rho_ref / 3
+    (0: the absolute one)."""
     qb = _OPP[q]
-    s = fin + fout
+    s = fin + fout - 2.0 * _W[q] * rho_ref
     fx = s * _C[qb, 0]
     fy = s * _C[qb, 1]
     fz = s * _C[qb, 2]
@@ -316,7 +321,7 @@ def _link_force(q, fin, fout, ux, uy, uz, galilean):
 
 @numba.njit(inline="always")
 def _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque):
-    fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean)
+    fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean, 0.0)
     force[p, 0] += fx
     force[p, 1] += fy
     force[p, 2] += fz
@@ -381,7 +386,7 @@ def _loc_add(loc, k, v):
 
 @numba.njit(cache=True)
 def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, rho_w, galilean,
-                   force, torque, acc):
+                   force, torque, acc, fs, flag, rho_gas, fs_mass, fs_phi):
     """fill_moving_links and link_forces in one pass over the links (one visit of each link's
     two populations instead of two). Returns (dm, hi, lo): the mass the next streaming moves
     from the particles into the fluid through the links, the sum over links of (slot value -
@@ -401,7 +406,18 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
     direction, then by cell in particle order). Over a particle's whole surface the sums 6-11
     are zero (a discrete closed surface); where it touches a wall or another particle they
     are not, and dF carries the absolute pressure rho / 3 on the other faces only
-    (Coupling.corrected). force and torque (n, 3) get the sums 0-5."""
+    (Coupling.corrected). force and torque (n, 3) get the sums 0-5.
+
+    With a free surface (`fs`): the links of cells that are gas now are skipped (no slot, no
+    force, no mass); dF is relative to the gas pressure rho_gas / 3 (as the walls' forces,
+    kernels.boundary.link_forces: the dry side has no links to balance the absolute pressure);
+    the mass a link moves into an interface cell, weighted by its fill fs_phi[x] (a film
+    against the particle, as the free surface weights an interface-interface link), is added
+    to its tracked mass fs_mass[x] now (a fluid cell's mass is its populations': it gets its
+    links' mass when it next streams).
+
+    Returns (dm, hi, lo, phi_, plo): (hi, lo) the fixed-point sum of all links' mass, (phi_,
+    plo) that of the links of fluid cells (pending until the next streaming)."""
     nx, ny = shape[0], shape[1]
     sy = nx
     sz = nx * ny
@@ -410,6 +426,8 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
     dm = 0.0
     hi = np.int64(0)
     lo = np.int64(0)
+    phi_ = np.int64(0)
+    plo = np.int64(0)
     scale = 2.0 ** MASS_EXP
     cur = -1
     for l in range(n_links):
@@ -419,6 +437,11 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
             prefetch_read(F, base + _OPP[qa] * G + xa)
             prefetch_write(F, base + qa * G + xa - (_C[qa, 0] + _C[qa, 1] * sy + _C[qa, 2] * sz))
         x = link_x[l]
+        fx_ = FLUID
+        if fs:
+            fx_ = flag[x]
+            if fx_ == GAS:
+                continue
         q = np.int64(link_q[l])
         p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
         if p != cur:
@@ -432,12 +455,18 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         fout = fin + 6.0 * _W[q] * rho_w * cu
         F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)] = fout
         d = fout - fin  # exact (Sterbenz): the mass this link moves
+        if fx_ == INTERFACE:
+            d = d * fs_phi[x]
+            fs_mass[x] += d
         dm += d
         v = np.int64(np.rint(d * scale))
         h = v >> 26
         hi += h
         lo += v - (h << 26)
-        fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean)
+        if fx_ == FLUID:
+            phi_ += h
+            plo += v - (h << 26)
+        fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean, rho_gas if fs else 0.0)
         _loc_add(loc, 0, fx)
         _loc_add(loc, 1, fy)
         _loc_add(loc, 2, fz)
@@ -456,26 +485,44 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         for k in range(3):
             force[p, k] = acc[p, k] * hs + acc[p, NC + k] * ls
             torque[p, k] = acc[p, 3 + k] * hs + acc[p, NC + 3 + k] * ls
-    return dm, hi, lo
+    return dm, hi, lo, phi_, plo
 
 
 @numba.njit(cache=True)
-def covered_transfer(F, base, G, shape, lo, period, cells, cell_p, n, px, mass, impulse, impulse_torque, acc):
+def covered_transfer(F, base, G, shape, lo, period, cells, cell_p, n, px, mass, impulse, impulse_torque, acc,
+                     fs, cov_f, fs_mass, phi):
     """Cells just covered by a particle give it their fluid: mass[t] = sum_q f*_q of cell
     cells[t] (the fluid mass it leaves, for the mass book), and its momentum sum_q f*_q c_q is
     added to impulse[cell_p[t]] (and (x - X) x that to impulse_torque). Interior cells only
     (a ghost cell is its owner's: mass 0, no momentum). Reads F copy `base` before the slots
     of the new links are filled. impulse and impulse_torque are not zeroed here; nor is acc
-    (n, 2 NC), which gets the same terms in fixed point (_acc_add, components 0-5)."""
+    (n, 2 NC), which gets the same terms in fixed point (_acc_add, components 0-5).
+
+    With a free surface (`fs`; cov_f the flags the cells had, map_cells): an interface cell
+    gives its tracked mass fs_mass[x] and that fraction m / rho of its momentum, a gas cell
+    nothing; every covered cell, ghosts too, ends with fs_mass = phi = 0."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     for t in range(n):
         x = cells[t]
         i, j, k = _cell_ijk(x, nx, ny)
-        if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
+        interior = not (i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2)
+        f = cov_f[t]
+        held = 0.0
+        if fs:
+            held = fs_mass[x]
+            fs_mass[x] = 0.0
+            phi[x] = 0.0
+        if not interior or (fs and f == GAS):
             mass[t] = 0.0
             continue
         rho, jx, jy, jz = cell_moments(F, base, G, x)
         mass[t] = rho
+        if fs and f == INTERFACE:
+            s = held / rho
+            mass[t] = held
+            jx *= s
+            jy *= s
+            jz *= s
         p = cell_p[t]
         rx = _nearest(lo[0] + i + 0.5 - px[p, 0], period[0])
         ry = _nearest(lo[1] + j + 0.5 - px[p, 1], period[1])
@@ -489,10 +536,66 @@ def covered_transfer(F, base, G, shape, lo, period, cells, cell_p, n, px, mass, 
         _acc_force(acc, p, jx, jy, jz, rx, ry, rz)
 
 
+@numba.njit(cache=True)
+def classify_uncovered(shape, cells, n, flag, stamp, epoch, phi):
+    """With a free surface: the kind of each cell a particle just uncovered (cells[:n], flag
+    FLUID from map_cells, stamp -epoch), from the flags of its 18 neighbours before this map
+    (the neighbours uncovered now count apart):
+      no FLUID or INTERFACE neighbour: GAS (the particle left the liquid: it brings none);
+      a GAS or an uncovered neighbour: INTERFACE, with phi the mean fill of its FLUID (1),
+        INTERFACE (phi) and GAS (0) neighbours (refill gives it that fraction of its cell);
+      otherwise FLUID.
+    So a fluid cell never touches gas. Ghost cells are classified from the neighbours the
+    block has; the caller then exchanges flags and fill (the owners' values)."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    sy = nx
+    sz = nx * ny
+    for t in range(n):
+        x = cells[t]
+        i, j, k = _cell_ijk(x, nx, ny)
+        liquid = 0
+        gas = 0
+        unc = 0
+        fsum = 0.0
+        cnt = 0
+        for q in range(1, 19):
+            ii = i + _C[q, 0]
+            jj = j + _C[q, 1]
+            kk = k + _C[q, 2]
+            if ii < 0 or ii > nx - 1 or jj < 0 or jj > ny - 1 or kk < 0 or kk > nz - 1:
+                continue
+            y = x + _C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz
+            if stamp[y] == -epoch:
+                unc += 1
+                continue
+            fy = flag[y]
+            if fy == FLUID:
+                liquid += 1
+                fsum += 1.0
+                cnt += 1
+            elif fy == INTERFACE:
+                liquid += 1
+                fsum += phi[y]
+                cnt += 1
+            elif fy == GAS:
+                gas += 1
+                cnt += 1
+        if liquid == 0:
+            flag[x] = GAS
+            phi[x] = 0.0
+        elif gas > 0 or unc > 0:
+            flag[x] = INTERFACE
+            phi[x] = fsum / cnt
+        else:
+            flag[x] = FLUID
+            phi[x] = 1.0
+
+
 @numba.njit(inline="always")
 def _usable(flag, stamp, epoch, n):
-    """Neighbour n was fluid before this map and still is (not covered, not just uncovered)."""
-    return flag[n] == FLUID and stamp[n] != -epoch
+    """Neighbour n was liquid (fluid or interface) before this map and still is (not
+    covered, not just uncovered)."""
+    return (flag[n] == FLUID or flag[n] == INTERFACE) and stamp[n] != -epoch
 
 
 @numba.njit(cache=True)
@@ -526,7 +629,7 @@ REFILL_NEQ = 1
 
 @numba.njit(cache=True)
 def refill(F, base, G, shape, lo, period, cells, cell_p, n, flag, stamp, epoch, rho_field, px, pv, pw, mode,
-           mass, impulse, impulse_torque, acc):
+           mass, impulse, impulse_torque, acc, fs, fs_mass, phi):
     """Populations of the cells a particle just uncovered (interior ones; a ghost gets its
     owner's values from the next halo exchange), in copy `base`:
 
@@ -544,14 +647,18 @@ def refill(F, base, G, shape, lo, period, cells, cell_p, n, flag, stamp, epoch, 
     cell_p[t] < 0 (the particle that left the cell is no longer listed): u_b = 0, no impulse.
     The momentum sum_q f_q c_q is taken from impulse[cell_p[t]] (and its moment from
     impulse_torque; and in fixed point from acc, see _acc_add). Reads flag, stamp (uncovered
-    cells: -epoch), rho_field (exchanged)."""
+    cells: -epoch), rho_field (exchanged).
+
+    With a free surface (`fs`, after classify_uncovered): a cell that is gas now gets nothing
+    (mass 0, no impulse); an interface cell holds the fraction phi[x] of its populations'
+    mass and momentum (fs_mass[x] = mass[t] = phi sum_q f_q); a fluid cell fs_mass = rho."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     sy = nx
     sz = nx * ny
     for t in range(n):
         x = cells[t]
         i, j, k = _cell_ijk(x, nx, ny)
-        if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
+        if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2 or (fs and flag[x] == GAS):
             mass[t] = 0.0
             continue
         p = cell_p[t]
@@ -606,6 +713,14 @@ def refill(F, base, G, shape, lo, period, cells, cell_p, n, flag, stamp, epoch, 
             mx += f * _C[a, 0]
             my += f * _C[a, 1]
             mz += f * _C[a, 2]
+        if fs:
+            s = phi[x]
+            if flag[x] == INTERFACE:
+                m *= s
+                mx *= s
+                my *= s
+                mz *= s
+            fs_mass[x] = m
         mass[t] = m
         if p < 0:
             continue

@@ -225,6 +225,9 @@ def mark(rho_in, shape, cells, flag, mass, phi, eps, lonely, new, conv):
             prefetch_read(rho_in, xa)
             prefetch_read(mass, xa)
             prefetch_write(phi, xa)
+        if flag[x] != INTERFACE:  # covered by a particle since the lists were made (the coupling's map)
+            new[t] = INTERFACE
+            continue
         rho = rho_in[x]
         m = mass[x]
         seen = 0  # bit f set: a neighbour with flag f (no branch per neighbour: their flags are random)
