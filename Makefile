@@ -5,7 +5,7 @@ PY = .venv/bin/python
 MPIEXEC = .venv/bin/mpiexec
 CORES := $(shell nproc)
 THREADS := $(shell r=$$(( $(CORES) / $(RANKS) )); [ $$r -lt 1 ] && r=1; echo $$r)
-DEMO_SCENE ?= jobs/scenes/dam_break.toml
+DEMO_SCENE ?= jobs/scenes/debris_flow_barrier.toml
 OUT ?= runs/demo
 
 .PHONY: setup demo test test-slow bench bench-dem bench-io clean

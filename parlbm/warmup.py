@@ -5,7 +5,8 @@ numba compiles a kernel the first time it is called and keeps it in its on-disk 
 generated per block shape). On a fresh installation the first free-surface run would spend
 about 40 s compiling before its first step. tools/setup.sh runs this once: a few steps of
 small scenes that between them call every kernel (fluid, walls, open faces, obstacles, free
-surface, rheology, DEM spheres and clumps, output and checkpoints), in two processes at
+surface, rheology, DEM spheres and clumps, the coupling with and without a free surface,
+output and checkpoints), in two processes at
 once on a machine with two cores or more. A run afterwards compiles only the stream-collide
 kernels of its own block shape (a few seconds, once per shape).
 """
@@ -21,7 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Two groups of about equal compile time (the free-surface kernels are the largest).
 GROUPS = (
-    ["jobs/scenes/dam_break.toml", "jobs/scenes/slump.toml"],
+    ["jobs/scenes/dam_break.toml", "jobs/scenes/slump.toml", "jobs/scenes/floating_sphere.toml"],
     ["tests/scenes/open_channel.toml", "tests/scenes/invariance.toml", "jobs/scenes/demo_channel.toml",
      "jobs/scenes/granular_tetra_barrier.toml", "jobs/scenes/granular_settling.toml",
      "jobs/scenes/settling_sphere.toml"],
