@@ -8,6 +8,7 @@ write-allocate counted), so the fraction is an upper bound a cache-friendly kern
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import subprocess
@@ -166,6 +167,58 @@ def time_case(case: str, n: int, precision: str, steps: int, comm=None) -> dict:
     return res
 
 
+COUPLED_N = 64  # the coupled cases' box (cells per side), whatever --size: d = 12 cells
+
+
+def _coupled_scene(fraction: float, precision: str):
+    """Spheres of 12 cells (1500 kg/m^3, 12 mm) settling in a 64^3 box of a viscous liquid
+    (1260 kg/m^3, 1 Pa s; tau 0.74), periodic in x and y, walls in z, at `fraction` solids by
+    volume (0: the same box of liquid alone, the fluid-only step on the same lattice)."""
+    from parlbm.scene import scene_from_dict
+
+    n, d = COUPLED_N, 0.012
+    count = int(round(fraction * n ** 3 * 1e-9 / (math.pi / 6 * d ** 3)))
+    sc = {"name": f"coupled{int(round(100 * fraction))}",
+          "domain": {"size": [n * 1e-3] * 3, "dx": 1e-3, "periodic": [True, True, False],
+                     "gravity": [0.0, 0.0, -9.81]},
+          "time": {"end": 1.0, "dt": 1e-4}, "boundary": {"z_min": "no_slip", "z_max": "no_slip"},
+          "fluid": {"density": 1260.0, "viscosity": 1.0, "collision": "trt"},
+          "numerics": {"precision": precision},
+          "output": {"fields": ["flag"]}}
+    if count:
+        sc["particles"] = {"material": [{"name": "grain", "density": 1500.0, "young_modulus": 1e6,
+                                         "poisson_ratio": 0.3, "restitution": 0.3, "friction": 0.3}],
+                           "group": [{"material": "grain", "shape": "sphere", "diameter": d, "count": count,
+                                      "region": {"shape": "box", "min": [0.0, 0.0, 0.0], "max": [n * 1e-3] * 3},
+                                      "placement": "random", "seed": 5}]}
+    return scene_from_dict(sc)
+
+
+def time_coupled(case: str, precision: str, steps: int) -> dict:
+    """Seconds per step of a coupled run (case coupled10, coupled30: 10% and 30% solids) and of
+    the fluid alone on the same lattice (coupled0), one rank, after a warm-up of 10 steps,
+    with the time of each piece of the step (where the time goes: mapping, links, force sums
+    and lubrication, DEM)."""
+    from mpi4py import MPI
+
+    from parlbm.runner import Run
+
+    frac = int(case[len("coupled"):]) / 100
+    run = Run(_coupled_scene(frac, precision), MPI.COMM_SELF, None, progress=False)
+    run.run(10)
+    before = run.step_seconds()
+    t = time.perf_counter()
+    run.run(steps)
+    el = time.perf_counter() - t
+    after = run.step_seconds()
+    pieces = {k: (after[k] - before.get(k, 0.0)) / steps for k in after if after[k] - before.get(k, 0.0) > 0}
+    active = run._active_cells()
+    return {"case": case, "n": COUPLED_N, "precision": precision, "ranks": 1, "threads": numba.get_num_threads(),
+            "steps": steps, "seconds": el, "seconds_per_step": el / steps, "active_cells": active,
+            "mlups": active * steps / el / 1e6, "particles": run.particle_count,
+            "bytes_per_cell": sum(b for _, b in run.memory()) / COUPLED_N ** 3, "pieces_per_step": pieces}
+
+
 def _bare_kernel_seconds(run, steps, comm) -> float:
     """Wall seconds of `steps` bare stream-collide kernel calls on the run's fluid runs (no
     halo exchange, walls, free surface or output), leaving the run's state as it was: the
@@ -270,6 +323,8 @@ def main_bench(args) -> int:
         plan.append(("dambreak3d", "float64", 1, cores, size))
     plan.append(("dambreak3d_run", "float64", 1, cores, n))
     plan.append(("dambreak3d", "float64", 2, 1, n))
+    for case in ("coupled0", "coupled10", "coupled30"):  # the coupled step against the fluid alone
+        plan.append((case, "float64", 1, 1, COUPLED_N))
     if args.quick:  # a smoke test of every kind of case, well under 30 s: one MPI run, no 2n, no whole run
         plan = [("periodic", "float64", 1, cores, n), ("periodic", "float32", 1, cores, n),
                 ("walled", "float64", 1, cores, n), ("periodic", "float64", 2, 1, n),
@@ -286,7 +341,10 @@ def main_bench(args) -> int:
     for case, prec, ranks, th, size in plan:
         if only and case not in only:
             continue
-        if ranks == 1:
+        if case.startswith("coupled"):
+            numba.set_num_threads(th)
+            r = time_coupled(case, prec, max(steps, 20))
+        elif ranks == 1:
             numba.set_num_threads(th)
             r = time_case(case, size, prec, steps)
         else:
@@ -318,8 +376,17 @@ def main_bench(args) -> int:
         ("freesurface3d_run_cost_per_cell_same_tank", key("tank3d"), key("dambreak3d_run"), "mlups"),
         ("freesurface3d_cost_per_cell_same_tank_2n", key("tank3d", 2 * n), key("dambreak3d", 2 * n), "mlups"),
     ]
+    # the coupled step against the fluid-only step on the same lattice (seconds per step)
+    for frac in (10, 30):
+        ratios.append((f"coupled{frac}_vs_fluid_step", key(f"coupled{frac}", COUPLED_N, 1, 1),
+                       key("coupled0", COUPLED_N, 1, 1), "seconds_per_step"))
     by = {(c["case"], c["n"], c["ranks"], c["threads"]): c for c in res["cases"] if c["precision"] == "float64"}
     summary = {name: by[num][field] / by[den][field] for name, num, den, field in ratios if num in by and den in by}
+    for c in res["cases"]:
+        if "pieces_per_step" in c and c["particles"]:
+            top = sorted(c["pieces_per_step"].items(), key=lambda kv: -kv[1])
+            print(f"  {c['case']} ({c['particles']} spheres) ms per step: "
+                  + ", ".join(f"{k} {1e3 * v:.2f}" for k, v in top))
     if key("periodic") in by:  # the full step through the solver against the bare kernel, same run
         summary["full_step_vs_bare_kernel"] = by[key("periodic")]["full_step_vs_bare_kernel"]
     res["summary"] = summary

@@ -7,9 +7,10 @@ on a simple cubic array, K(c); Stokes settling in a periodic box, U = U_St / K(c
 
 Measured with the default fluid (TRT, Lambda = 3/16, tau = 1), sphere centred on a lattice
 node (drag) or off it (settling):
-- drag on a fixed sphere, c = 0.0654: K -3.0% (d = 8, L = 16), -4.6% (d = 12, L = 24),
-  -3.8% (d = 16, L = 32) below the series; independent of tau with Lambda = 3/16. With
-  Lambda = 1/12: -2.2% (d = 12); BGK tau = 0.7: -0.6% (d = 12).
+- drag on a fixed sphere, c = 0.0654, body force on the fluid (K / (1 - c) against the series,
+  test_drag_simple_cubic_array): +3.7% (d = 8, L = 16), +2.1% (d = 12, L = 24); independent of
+  tau with Lambda = 3/16. Four fractions at d = 16 against Zick & Homsy: within 3%
+  (test_drag_simple_cubic_array_four_fractions).
 - settling at Re 0.05-0.07: U from U_St / K(c) -0.3% (d = 8, L = 32), -0.8% (d = 8, L = 48),
   -0.7% (d = 12, L = 48), -1.2% (d = 12, L = 72); the test runs the first.
 - rank invariance (a 1- and 2-rank script, not a test here): a sphere moving across the
@@ -246,13 +247,38 @@ def drag_K(d, L, tau=1.0, g=2e-6):
     return F[0], body, F[0, 0] / (6 * math.pi * nu * d / 2 * U)
 
 
-@pytest.mark.parametrize("d, L, measured", [(8, 16, -0.0304), (12, 24, -0.0455)])
+@pytest.mark.parametrize("d, L, measured", [(8, 16, 0.0374), (12, 24, 0.0213)])
 def test_drag_simple_cubic_array(d, L, measured):
+    """The body force acts on the fluid only, so the sphere takes f V_fluid; driven by a mean
+    pressure gradient f (Zick & Homsy, Sangani & Acrivos) it would take f L^3, the fluid's
+    flow being the same: K of the references is the measured one over (1 - c)."""
     F, body, K = drag_K(d, L)
     assert abs(F[0] / body - 1) < 1e-5     # momentum balance: the links take the whole body force
     assert abs(F[1]) < 1e-12 * body and abs(F[2]) < 1e-12 * body
-    err = K / k_series(math.pi / 6 * d ** 3 / L ** 3) - 1
+    c = math.pi / 6 * d ** 3 / L ** 3
+    err = K / (1 - c) / k_series(c) - 1
     assert abs(err) < 0.05
+    assert abs(err - measured) < 0.003, err
+
+
+# Zick & Homsy (1982), J. Fluid Mech. 115, 13, Table 2: K of a simple cubic array (REFERENCES.md)
+ZICK_HOMSY = {0.027: 2.008, 0.064: 2.810, 0.125: 4.292, 0.216: 7.442, 0.343: 15.4}
+
+
+@pytest.mark.parametrize("c, L, measured", [pytest.param(0.027, 43, 0.0017, marks=pytest.mark.slow),
+                                            (0.064, 31, 0.0255), (0.125, 25, 0.0085), (0.216, 21, 0.0293)])
+def test_drag_simple_cubic_array_four_fractions(c, L, measured):
+    """Drag on a simple cubic array at four volume fractions, spheres of about 16 cells
+    (d = L (6 c / pi)^(1/3): 16.0, 15.4, 15.5, 15.6) centred on a cell, TRT tau = 1: K / (1 - c)
+    (test_drag_simple_cubic_array) against Zick & Homsy within 5% (measured +0.2%, +2.6%, +0.9%,
+    +2.9%; +5.0% at c = 0.343, L = 19). The staircase matters: the same fractions with the centre
+    on a cell corner (L even: 32, 26, 22) give +4.7%, +5.4%, +3.3%. c = 0.027 (43^3 cells, 76 s)
+    runs in `make test-slow`."""
+    d = L * (6 * c / math.pi) ** (1 / 3)
+    F, body, K = drag_K(d, L)
+    assert abs(F[0] / body - 1) < 1e-5
+    err = K / (1 - c) / ZICK_HOMSY[c] - 1
+    assert abs(err) < 0.05, err
     assert abs(err - measured) < 0.003, err
 
 
