@@ -190,7 +190,7 @@ def _coupled_scene(fraction: float, precision: str):
                                          "poisson_ratio": 0.3, "restitution": 0.3, "friction": 0.3}],
                            "group": [{"material": "grain", "shape": "sphere", "diameter": d, "count": count,
                                       "region": {"shape": "box", "min": [0.0, 0.0, 0.0], "max": [n * 1e-3] * 3},
-                                      "placement": "random", "seed": 5}]}
+                                      "placement": "lattice" if fraction > 0.2 else "random", "seed": 5}]}
     return scene_from_dict(sc)
 
 
