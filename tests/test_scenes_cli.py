@@ -56,6 +56,10 @@ def test_scene_runs_on_1_and_2_ranks(scene, tmp_path):
     counts = (1, 2, 3) if os.path.basename(scene) == "dam_break.toml" else (1, 2)
     results = {n: check_output(run_scene(scene, n, str(tmp_path / f"r{n}"))) for n in counts}
     rows1, last1 = results[1]
+    if "report = true" in open(scene).read():  # output.report: the run ends by writing DIR/report/
+        text = open(tmp_path / "r1" / "report" / "summary.md").read()
+        for part in ("## Obstacle forces", "## Front and run-out", "## Mass budget", "## Cost"):
+            assert part in text, part
     for n in counts[1:]:
         rows, last = results[n]
         assert len(rows) == len(rows1)
