@@ -377,7 +377,17 @@ class FluidPhase(Phase):
         return frac
 
     def obstacle_forces(self):
-        forces = self.fluid.obstacle_forces_global(self.run.comm)
+        """The momentum exchange of this step and of the last one, averaged: near tau = 1/2
+        the post-collision populations carry a non-equilibrium part that changes sign every
+        step ((1 - 1/tau) per step), so one step's force alternates (the main job's barrier,
+        tau 0.51: 11.9 N on even steps, 7.3 N on odd ones, at dx = 6.25 mm; a series row every
+        70 steps would read the high one). The other population copy still holds the last
+        step's post-collision populations and their slots. At step 0 only this step's."""
+        fl, comm = self.fluid, self.run.comm
+        forces = fl.obstacle_forces_global(comm)
+        if self.run.sim.step > 0:
+            last = fl.links.obstacle_forces_global(comm, fl.F, (1 - fl.parity) * 19 * fl.G, fl.G, fl.flag)
+            forces = 0.5 * (forces + last)
         return np.array([self.run.units.force_si(f) for f in forces]).reshape(-1, 3)
 
     def fields(self):

@@ -23,13 +23,14 @@ Model and coefficients
 
 What is measured (one rank, dx = 6.25 mm: 128 x 16 x 32 cells, the barrier 13 cells = 81.25 mm
 high as the cell-centre voxelisation of the 80 mm box gives; time.end = 0.75 s)
-  * force: obstacle.barrier.force_x, every 10 steps the mean of two consecutive steps: one
-    step's value alternates between even and odd steps (at t = 0.65-0.7 s: 11.9 N on even,
-    7.3 N on odd steps, each +-0.7 N; at dx = 5 mm 9.5 N on even, 9.9 N on odd steps), so a
-    sample at a fixed even stride can be 24% off; the pair mean agrees with the integral of
-    the pressure field over the wall face (9.5-10.3 N against 9.4-10.1 N). What is left rings
-    with the pressure waves of the weakly compressible fluid (+-10%), so the force is averaged
-    over 0.1 s windows.
+  * force: obstacle.barrier.force_x every 10 steps, which is the mean of that step's and the
+    last step's momentum exchange (parlbm.phases.FluidPhase.obstacle_forces): one step's value
+    alternates between even and odd steps (at t = 0.65-0.7 s: 11.9 N on even, 7.3 N on odd
+    steps, each +-0.7 N; at dx = 5 mm 9.5 N on even, 9.9 N on odd steps), so a sample at a
+    fixed even stride would be 24% off; the pair mean agrees with the integral of the pressure
+    field over the wall face (9.5-10.3 N against 9.4-10.1 N). What is left rings with the
+    pressure waves of the weakly compressible fluid (+-10%), so the force is averaged over
+    0.1 s windows.
   * depth profile h(x) = the fill summed over each column times dx, averaged across the width;
     depth-averaged velocity v(x) = sum(fill u_x) dx / h; every 0.01 s.
   * static phase, t = 0.65-0.75 s (the front reached the barrier at 0.35 s; the mud behind the
@@ -39,8 +40,8 @@ high as the cell-centre voxelisation of the 80 mm box gives; time.end = 0.75 s)
     The mud overtopping the crest leaves the wall as a nappe: the lee face stays dry (no thrust
     against the flow), the sheet lands 1-2 cm downstream. dx = 5 mm (the scene's own): 9.62 N
     against 9.57 N, +0.5%; dx = 10 mm: 9.00 N against 8.33 N, +8% (too coarse).
-  * impact phase: the 0.1 s window around the peak of the force (centred at 0.475 s) averages
-    10.98 N, only 14% above the static force: the surge is slow. The incoming flow two barrier
+  * impact phase: the 0.1 s window around the peak of the force (centred at 0.50 s) averages
+    11.00 N, only 14% above the static force: the surge is slow. The incoming flow two barrier
     heights upstream (x = 0.49 m), averaged over the 0.05 s after first contact (before the
     surge reflected by the wall gets there), has h = 34.6 mm and v = 1.06 m/s (Froude 1.85).
     With k = 1 and alpha = 1 the estimate is 7.98 N: the run is 38% above it. The alpha the run
@@ -107,12 +108,10 @@ def record(tmp_path_factory):
     ft, ht, hs, qs = [], [], [], []
     n = 0
     while run.sim.time < T_END - 0.5 * dt:
-        run.run(FORCE_EVERY - 1)
-        f_a = run.diagnostics()["obstacle.barrier.force_x"]
-        run.run(1)
+        run.run(FORCE_EVERY)
         n += 1
-        # a pair of consecutive steps: one step's value alternates between even and odd steps
-        ft.append((run.sim.time - dt / 2, 0.5 * (f_a + run.diagnostics()["obstacle.barrier.force_x"])))
+        # the series value: the mean of this step's and the last step's (one step's alternates)
+        ft.append((run.sim.time - dt / 2, run.diagnostics()["obstacle.barrier.force_x"]))
         if n % field_every == 0:
             f = run.fields(("fill", "velocity"))
             fill, u = f["fill"], f["velocity"][..., 0]
