@@ -319,6 +319,17 @@ def test_settling_sphere_periodic_box():
     assert abs(err) < 0.01, err   # measured -0.3%
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("L, measured", [(48, -0.007), (72, -0.0175)])
+def test_settling_sphere_d12_two_boxes(L, measured):
+    """d = 12 in two periodic boxes (48^3 and 72^3 cells): U_St / K(c) within 5% (measured
+    -0.7% and -1.7% after 3000 steps; the larger box's flow is still developing, its viscous
+    time L^2 / nu being 31,000 steps). About 40 s for both on 2 threads: `make test-slow`."""
+    err, re = settling_error(12, L)
+    assert re < 0.1
+    assert abs(err) < 0.05 and abs(err - measured) < 0.004, err
+
+
 # ---------------------------------------------------------------------------- lubrication
 
 def test_lubrication_pair_and_wall():

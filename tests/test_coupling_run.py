@@ -14,6 +14,7 @@ of this step's and the last step's; CouplingPhase.HYDRO):
   24 x 24): rotation 0.9813 of half the shear rate (the walls at 4 diameters and the images
   at 3 diameters slow it down).
 """
+import math
 import os
 import tempfile
 
@@ -177,3 +178,46 @@ def test_sphere_settling_onto_the_floor_with_lubrication():
     assert -0.05 < rest < 0.0 and abs(v[-1]) < 0.01  # mm/s: at rest
     assert gap.min() > rest - 1e-4  # no overshoot beyond the resting overlap
     assert v.max() < 1e-3  # no rebound
+
+
+def hindered_settling_speed(c, d=0.008, drho=500.0, mu=1.0):
+    """Mean settling speed (m/s) of a random suspension of spheres (8 cells across, 1500 kg/m^3
+    in a 1 Pa s liquid of 1000 kg/m^3: Stokes speed 17.4 mm/s, Re 0.14) at solid fraction c in
+    the upper part of a tank 32 x 32 x 128 cells (periodic sideways, walls below and above:
+    the liquid's return flow keeps the volume flux zero), steps 1500-3000."""
+    from parlbm.scene import scene_from_dict
+
+    n = int(round(c * 0.032 * 0.032 * 0.08 / (math.pi / 6 * d ** 3)))
+    sc = {"name": "hindered", "time": {"end": 1.0, "dt": 1e-4},
+          "domain": {"size": [0.032, 0.032, 0.128], "dx": 0.001, "periodic": [True, True, False],
+                     "gravity": [0.0, 0.0, -9.81]},
+          "boundary": {"z_min": "no_slip", "z_max": "no_slip"},
+          "fluid": {"density": 1000.0, "viscosity": mu, "collision": "trt"},
+          "particles": {"material": [{"name": "g", "density": 1000.0 + drho, "young_modulus": 1e6,
+                                      "poisson_ratio": 0.3, "restitution": 0.3, "friction": 0.3}],
+                        "group": [{"material": "g", "shape": "sphere", "diameter": d, "count": n,
+                                   "region": {"shape": "box", "min": [0, 0, 0.04], "max": [0.032, 0.032, 0.12]},
+                                   "placement": "random", "seed": 3}]},
+          "output": {"fields": ["flag"]}}
+    run = Run(scene_from_dict(sc), MPI.COMM_SELF, None, progress=False).run(1500)
+    v = []
+    for _ in range(15):
+        run.run(100)
+        s = run.granular.store
+        v.append(-s.v[:s.n, 2].mean())
+    return float(np.mean(v))
+
+
+@pytest.mark.slow
+def test_richardson_zaki_exponent():
+    """Hindered settling of a random suspension at four solid fractions follows (1 - c)^n:
+    the slope of ln v against ln(1 - c) is n = 4.46 (measured; Richardson & Zaki 1954: 4.65 at
+    low Re). v / U_St = 0.600, 0.472, 0.343, 0.285 at c = 0.05, 0.10, 0.15, 0.20; the fit's
+    v(c -> 0) is 0.75 U_St (the tank's walls and the periodic images slow a lone sphere).
+    About 2 minutes on one core: `make test-slow`."""
+    cs = np.array([0.05, 0.10, 0.15, 0.20])
+    v = np.array([hindered_settling_speed(c) for c in cs])
+    n, a = np.polyfit(np.log(1 - cs), np.log(v), 1)
+    u_st = 2 / 9 * 500.0 * 9.81 * 0.004 ** 2 / 1.0
+    assert abs(n - 4.46) < 0.3, (n, v / u_st)
+    assert abs(math.exp(a) / u_st - 0.75) < 0.05
