@@ -8,6 +8,7 @@
 - The cell kinds of a coupled free-surface run: a cell a particle uncovers in the air stays
   gas, in the liquid it becomes fluid, at the surface interface; a fluid cell never touches
   gas; the covered cells hold no tracked mass or fill.
+- The mass budget of 50 grains falling into a Bingham pool closes to round-off on one rank.
 """
 import os
 
@@ -84,3 +85,23 @@ def test_cells_a_particle_leaves_in_air_liquid_and_surface(tmp_path):
             assert not fs.mass[part].any() and not fs.phi[part].any()
     # the sphere falls through the air, then through the surface into the liquid
     assert seen[GAS] > 0 and seen[INTERFACE] > 0 and seen[FLUID] > 0, seen
+
+
+def test_mass_budget_closes_on_one_rank():
+    """tests/scenes/coupling_free_surface.toml (50 grains falling into a Bingham pool), 2000
+    steps on one rank: fluid_mass less the coupling's mass book stays constant to 1e-12 of the
+    liquid mass (measured 1e-14) while the grains cross the surface (the same on N ranks:
+    tests/mpi/test_coupling_fs_mpi.py)."""
+    run = make(os.path.join(REPO, "tests", "scenes", "coupling_free_surface.toml"), ["time.end=0.2"])
+    fluid = next(ph for ph in run.phases if ph.name == "fluid")
+    coupling = next(ph for ph in run.phases if ph.name == "coupling")
+    m0 = fluid.liquid_mass()
+    b0 = m0 - coupling.mass_in()
+    worst, moved = 0.0, 0.0
+    for _ in range(200):
+        run.run(10)
+        inn = coupling.mass_in()
+        worst = max(worst, abs(fluid.liquid_mass() - inn - b0) / m0)
+        moved = max(moved, abs(inn - (m0 - b0)))
+    assert moved > 1.0  # lattice mass: cells covered and uncovered, links
+    assert worst < 1e-12, worst

@@ -8,12 +8,12 @@ clumps cross the surface and the block cuts.
   bit.
 - Mass: the liquid mass less what the coupling added (series column coupling_mass_in: cells
   uncovered minus covered plus what the moving links brought in) stays constant to 1e-12
-  relative, on 1 rank and on this run's ranks, while the grains move through the surface.
+  relative on this run's ranks (on 1 rank: tests/test_coupling_free_surface.py) while the
+  grains move through the surface.
 
 Run: mpiexec -n 3 python -m pytest --with-mpi tests/mpi/test_coupling_fs_mpi.py
 """
 import os
-import tempfile
 
 import numpy as np
 import pytest
@@ -29,69 +29,15 @@ N = 250  # steps before and after the checkpoint (grains cross the surface in bo
 # 36 x 12 x 24 cells; slabs along x on 2 and 3 ranks (cuts at 18, and 12 and 24); a pool
 # 10 cells deep; 50 grains (d = 3 mm: 3 cells, spheres and tetrahedra) start in the air
 # above it (they land within 500 steps) and in the surface layer.
-SCENE = """
-name = "coupling_free_surface"
-[domain]
-size = [0.036, 0.012, 0.024]
-dx = 0.001
-periodic = [false, true, false]
-gravity = [0.0, 0.0, -9.81]
-[time]
-end = 0.05
-dt = 1.0e-4
-[fluid]
-density = 1000.0
-rheology = "bingham"
-plastic_viscosity = 0.05
-yield_stress = 0.2
-collision = "trt"
-tau_max = 10.0
-[[fluid.fill]]
-shape = "box"
-min = [0.0, 0.0, 0.0]
-max = [0.036, 0.012, 0.010]
-[particles]
-[[particles.material]]
-name = "grain"
-density = 2500.0
-young_modulus = 1.0e6
-poisson_ratio = 0.3
-restitution = 0.3
-friction = 0.5
-[[particles.group]]
-material = "grain"
-shape = "sphere"
-diameter = 0.003
-count = 35
-region = { shape = "box", min = [0.0, 0.0, 0.008], max = [0.036, 0.012, 0.016] }
-placement = "random"
-seed = 3
-[[particles.group]]
-material = "grain"
-shape = "tetrahedron"
-diameter = 0.003
-count = 15
-region = { shape = "box", min = [0.0, 0.0, 0.0165], max = [0.036, 0.012, 0.0235] }
-placement = "random"
-seed = 4
-[output]
-every = 0.005
-series_every = 0.001
-fields = ["flag", "fill", "velocity", "pressure"]
-particles = true
-"""
+SCENE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scenes",
+                     "coupling_free_surface.toml")
+
 FIELDS = ("flag", "fill", "velocity", "pressure")
 
 
 @pytest.fixture(scope="module")
 def scene_path():
-    path = None
-    if MPI.COMM_WORLD.rank == 0:
-        d = tempfile.mkdtemp(prefix="parlbm-coupling-fs-")
-        path = os.path.join(d, "coupling_free_surface.toml")
-        with open(path, "w") as fh:
-            fh.write(SCENE)
-    return MPI.COMM_WORLD.bcast(path, root=0)
+    return SCENE
 
 
 @pytest.fixture
@@ -188,13 +134,10 @@ def test_rank_invariance_and_restart(scene_path, shared_dir):
 
 
 def test_mass_budget_closes(scene_path):
-    """2000 steps: the grains fall through the surface and settle; the budget closes to
-    1e-12 of the liquid mass on 1 rank and on this run's ranks (measured: 1e-14)."""
+    """2000 steps on this run's ranks: the grains fall through the surface and settle; the
+    budget closes to 1e-12 of the liquid mass (measured: 1e-14; on 1 rank:
+    tests/test_coupling_free_surface.py)."""
     comm = MPI.COMM_WORLD
-    steps = 2000
-    one = serial(lambda: budget(make(scene_path, MPI.COMM_SELF, sets=["time.end=0.2"]), steps))
-    many = budget(make(scene_path, comm, sets=["time.end=0.2"]), steps)
-    for worst, moved in (one, many):
-        assert moved > 1.0  # lattice mass: cells covered and uncovered, links
-        assert worst < 1e-12, worst
-    assert one == many  # exact sums: the same bits
+    worst, moved = budget(make(scene_path, comm, sets=["time.end=0.2"]), 2000)
+    assert moved > 1.0  # lattice mass: cells covered and uncovered, links
+    assert worst < 1e-12, worst
