@@ -22,6 +22,8 @@ import itertools
 import numpy as np
 from mpi4py import MPI
 
+from decomposition.halo import wait_yielding
+
 
 OFFSETS = tuple(d for d in itertools.product((-1, 0, 1), repeat=3) if d != (0, 0, 0))
 _INDEX = {d: n for n, d in enumerate(OFFSETS)}
@@ -89,14 +91,14 @@ class Migrator:
         rcount = {k: np.zeros(1, np.int64) for k in keys}
         reqs = [comm.Irecv([rcount[k], MPI.INT64_T], source=k[0], tag=k[1] + tag) for k in keys]
         reqs += [comm.Isend([counts[k], MPI.INT64_T], dest=k[0], tag=k[1] + tag) for k in keys]
-        MPI.Request.Waitall(reqs)
+        wait_yielding(reqs)
         recv = {k: np.empty(int(rcount[k][0]), dtype=dtype) for k in keys}
         reqs = [comm.Irecv([recv[k].view(np.uint8), MPI.BYTE], source=k[0], tag=k[1] + tag + 1000)
                 for k in keys if len(recv[k])]
         reqs += [comm.Isend([np.ascontiguousarray(sends[k]).view(np.uint8), MPI.BYTE], dest=k[0],
                             tag=k[1] + tag + 1000) for k in keys if len(sends[k])]
         self.bytes_sent += sum(sends[k].nbytes for k in keys)
-        MPI.Request.Waitall(reqs)
+        wait_yielding(reqs)
         return [recv[k] for k in keys]
 
     def migrate(self, records, owners=None):
@@ -187,7 +189,7 @@ class Migrator:
                 local_max = np.maximum(local_max, np.abs(v).max(axis=0))
         vmax = local_max.copy()
         if self.comm is not None:
-            self.comm.Allreduce(local_max, vmax, op=MPI.MAX)
+            wait_yielding([self.comm.Iallreduce(local_max, vmax, op=MPI.MAX)])
         if not np.all(np.isfinite(vmax)):
             raise FloatingPointError("return_sums: a term is not finite")
         exp = np.array([52 - int(np.frexp(v)[1]) if v > 0 else 0 for v in vmax])
@@ -230,12 +232,12 @@ class Migrator:
         rcount = {k: np.zeros(1, np.int64) for k in recv_keys}
         reqs = [comm.Irecv([rcount[k], MPI.INT64_T], source=k[0], tag=TAG_GHOST + k[1]) for k in recv_keys]
         reqs += [comm.Isend([counts[k], MPI.INT64_T], dest=k[0], tag=TAG_GHOST + k[1]) for k in sends]
-        MPI.Request.Waitall(reqs)
+        wait_yielding(reqs)
         recv = {k: np.empty(int(rcount[k][0]), dtype=dtype) for k in recv_keys}
         reqs = [comm.Irecv([recv[k].view(np.uint8), MPI.BYTE], source=k[0], tag=TAG_GHOST + 100 + k[1])
                 for k in recv_keys if len(recv[k])]
         reqs += [comm.Isend([np.ascontiguousarray(v).view(np.uint8), MPI.BYTE], dest=k[0], tag=TAG_GHOST + 100 + k[1])
                  for k, v in sends.items() if len(v)]
         self.bytes_sent += sum(v.nbytes for v in sends.values())
-        MPI.Request.Waitall(reqs)
+        wait_yielding(reqs)
         return [recv[k] for k in recv_keys]

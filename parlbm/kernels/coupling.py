@@ -536,6 +536,18 @@ def covered_transfer(F, base, G, shape, lo, period, cells, cell_p, n, px, mass, 
         _acc_force(acc, p, jx, jy, jz, rx, ry, rz)
 
 
+@numba.njit(inline="always")
+def _neighbour(x, i, j, k, q, nx, ny, nz, edge):
+    """Flat index of the neighbour of cell x (local i, j, k) along c_q, or -1 when it lies
+    outside the ghosted block (edge 0) or outside the interior (edge 1)."""
+    ii = i + _C[q, 0]
+    jj = j + _C[q, 1]
+    kk = k + _C[q, 2]
+    if ii < edge or ii > nx - 1 - edge or jj < edge or jj > ny - 1 - edge or kk < edge or kk > nz - 1 - edge:
+        return -1
+    return x + _C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny
+
+
 @numba.njit(cache=True)
 def classify_uncovered(shape, cells, n, flag, stamp, epoch, phi):
     """With a free surface: the kind of each cell a particle just uncovered (cells[:n], flag
@@ -548,8 +560,6 @@ def classify_uncovered(shape, cells, n, flag, stamp, epoch, phi):
     So a fluid cell never touches gas. Ghost cells are classified from the neighbours the
     block has; the caller then exchanges flags and fill (the owners' values)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
-    sy = nx
-    sz = nx * ny
     for t in range(n):
         x = cells[t]
         i, j, k = _cell_ijk(x, nx, ny)
@@ -559,12 +569,9 @@ def classify_uncovered(shape, cells, n, flag, stamp, epoch, phi):
         fsum = 0.0
         cnt = 0
         for q in range(1, 19):
-            ii = i + _C[q, 0]
-            jj = j + _C[q, 1]
-            kk = k + _C[q, 2]
-            if ii < 0 or ii > nx - 1 or jj < 0 or jj > ny - 1 or kk < 0 or kk > nz - 1:
+            y = _neighbour(x, i, j, k, q, nx, ny, nz, 0)
+            if y < 0:
                 continue
-            y = x + _C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz
             if stamp[y] == -epoch:
                 unc += 1
                 continue
@@ -606,19 +613,12 @@ def neighbour_density(F, base, G, shape, cells, n, flag, stamp, epoch, rho_field
     neighbour densities on any decomposition (a ghost's populations are only those that
     stream into the block). Reads F copy `base`."""
     nx, ny, nz = shape[0], shape[1], shape[2]
-    sy = nx
-    sz = nx * ny
     for t in range(n):
         x = cells[t]
         i, j, k = _cell_ijk(x, nx, ny)
         for q in range(1, 19):
-            ii = i + _C[q, 0]
-            jj = j + _C[q, 1]
-            kk = k + _C[q, 2]
-            if ii < 1 or ii > nx - 2 or jj < 1 or jj > ny - 2 or kk < 1 or kk > nz - 2:
-                continue
-            y = x + _C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz
-            if not _usable(flag, stamp, epoch, y):
+            y = _neighbour(x, i, j, k, q, nx, ny, nz, 1)
+            if y < 0 or not _usable(flag, stamp, epoch, y):
                 continue
             rho_field[y] = cell_density(F, base, G, y)
 

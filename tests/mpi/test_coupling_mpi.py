@@ -12,9 +12,8 @@ import numpy as np
 import pytest
 from mpi4py import MPI
 
-from parlbm.checkpoint import read_checkpoint
-from parlbm.runner import Run
-from parlbm.scene import load_scene
+from coupled_state import assert_restarts_both_ways, assert_same, make, serial
+from coupled_state import gathered as gathered_state
 
 pytestmark = [pytest.mark.mpi(min_size=2), pytest.mark.timeout(600)]
 
@@ -97,43 +96,9 @@ def shared_dir(tmp_path):
     return MPI.COMM_WORLD.bcast(str(tmp_path), root=0)
 
 
-def make(path, comm, out=None, sets=()):
-    return Run(load_scene(path, list(sets)), comm, out, progress=False)
-
-
 def gathered(run, comm):
-    """(fields {name: global array}, particles {name: array sorted by id}) on every rank."""
-    f = run.fields(("flag", "velocity", "pressure"))
-    parts = comm.allgather((run.sub.global_slices(), f))
-    fields = {}
-    for name in f:
-        b = f[name]
-        g = np.empty(tuple(run.grid.global_shape) + b.shape[3:], b.dtype)
-        for sl, blk in parts:
-            g[sl] = blk[name]
-        fields[name] = g
-    p = run.granular.snapshot_particles()
-    allp = comm.allgather(p)
-    cols = {k: np.concatenate([q[k] for q in allp]) for k in p}
-    order = np.argsort(cols["id"])
-    return fields, {k: v[order] for k, v in cols.items()}
-
-
-def assert_same(a, b, what):
-    fa, pa = a
-    fb, pb = b
-    for k in fa:
-        assert np.array_equal(fa[k], fb[k]), f"{what}: field {k} differs"
-    assert set(pa) == set(pb)
-    for k in pa:
-        assert np.array_equal(pa[k], pb[k]), f"{what}: particle {k} differs"
-
-
-def serial(fn):
-    """fn() on rank 0 (COMM_SELF runs), its result on every rank."""
-    comm = MPI.COMM_WORLD
-    out = fn() if comm.rank == 0 else None
-    return comm.bcast(out, root=0)
+    """(fields, particles) of the run on every rank (coupled_state.gathered)."""
+    return gathered_state(run, comm, ("flag", "velocity", "pressure"))
 
 
 def test_rank_invariance_and_restart(scene_path, shared_dir):
@@ -149,26 +114,7 @@ def test_rank_invariance_and_restart(scene_path, shared_dir):
         sets = [f"parallel.grid={grid}" if grid != "auto" else 'parallel.grid="auto"']
         got = gathered(make(scene_path, comm, sets=sets).run(2 * N), comm)
         assert_same(ref, got, f"{comm.size} ranks, grid {grid}")
-    # N ranks -> checkpoint -> 1 rank
-    a = make(scene_path, comm, os.path.join(shared_dir, "a")).run(N)
-    path = comm.bcast(a.last_checkpoint[1], root=0)
-
-    def one():
-        b = make(scene_path, MPI.COMM_SELF, os.path.join(shared_dir, "b"))
-        assert read_checkpoint(path, b) == N
-        return gathered(b.run(N), MPI.COMM_SELF)
-
-    assert_same(ref, serial(one), f"restart {comm.size} -> 1")
-
-    # 1 rank -> checkpoint -> N ranks
-    def first():
-        c = make(scene_path, MPI.COMM_SELF, os.path.join(shared_dir, "c")).run(N)
-        return c.last_checkpoint[1]
-
-    path = serial(first)
-    d = make(scene_path, comm, os.path.join(shared_dir, "d"))
-    assert read_checkpoint(path, d) == N
-    assert_same(ref, gathered(d.run(N), comm), f"restart 1 -> {comm.size}")
+    assert_restarts_both_ways(scene_path, shared_dir, N, ref, gathered)
 
 
 def test_resplit_continues_bit_for_bit(scene_path):
