@@ -5,7 +5,8 @@ the same final state, bit for bit, as an uninterrupted run.
 
 The daemons are started here unless they already run (tools/run_tests.sh starts them before the
 tests and stops them after), and stopped again by whoever started them. The tests skip only when
-SLURM cannot be installed (not root, or apt fails), with that reason.
+SLURM cannot be installed (not root, or apt fails), with that reason, and never under CI
+(the environment variable CI set), where that is a failure.
 """
 import csv
 import glob
@@ -34,7 +35,9 @@ def slurm():
     if subprocess.run([SCRIPT, "status"], env=env, capture_output=True, timeout=60).returncode != 0:
         p = subprocess.run([SCRIPT, "start"], env=env, capture_output=True, text=True, timeout=600)
         if p.returncode != 0:
-            if "Install them as root" in p.stderr or "cannot install SLURM" in p.stderr:
+            # a user without root (or without a package mirror) is told why the tier did not
+            # run; CI (CI set, as .ci/run's callers do) must run it, so there it fails
+            if ("Install them as root" in p.stderr or "cannot install SLURM" in p.stderr) and not os.environ.get("CI"):
                 pytest.skip("SLURM cannot be installed here: " + " ".join(p.stderr.split()))
             raise AssertionError(f"tools/slurm_local.sh start failed ({p.returncode}):\n{p.stdout}\n{p.stderr}")
         started = True

@@ -26,15 +26,10 @@ say() { echo "[setup] $*"; }
 
 # 1. System MPI and parallel HDF5.
 if ! command -v mpicc.mpich >/dev/null || ! pkg-config --exists hdf5-mpich 2>/dev/null; then
-    if [[ $(id -u) -ne 0 ]]; then
-        echo "[setup] MPICH and parallel HDF5 are missing. Install them as root with:" >&2
-        echo "    apt-get update && apt-get install -y --no-install-recommends $APT_PACKAGES" >&2
-        exit 1
-    fi
-    say "installing $APT_PACKAGES (apt)"
-    export DEBIAN_FRONTEND=noninteractive
-    apt-get update -qq
-    apt-get install -y -qq --no-install-recommends $APT_PACKAGES >/dev/null
+    # shellcheck source=tools/apt_install.sh
+    source tools/apt_install.sh
+    # shellcheck disable=SC2086
+    apt_install setup "MPICH and parallel HDF5" $APT_PACKAGES || exit 1
 fi
 MPI_TAG="mpich-$(dpkg-query -W -f='${Version}' libmpich-dev 2>/dev/null || echo x)-hdf5-$(pkg-config --modversion hdf5-mpich)"
 MPI_TAG=${MPI_TAG//[^A-Za-z0-9._-]/_}

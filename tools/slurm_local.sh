@@ -18,23 +18,16 @@ CTLD_PORT=${PARLBM_SLURMCTLD_PORT:-16817}
 SLURMD_PORT=${PARLBM_SLURMD_PORT:-16818}
 export SLURM_CONF="$CONF"
 say() { echo "[slurm_local] $*"; }
+# shellcheck source=tools/apt_install.sh
+source "$(dirname "$0")/apt_install.sh"
 
 pid_alive() { [[ -f "$1" ]] && kill -0 "$(cat "$1")" 2>/dev/null; }
 
 install_packages() {
     command -v slurmctld >/dev/null && command -v slurmd >/dev/null && command -v munged >/dev/null \
         && command -v sbatch >/dev/null && return 0
-    if [[ $(id -u) -ne 0 ]]; then
-        echo "[slurm_local] SLURM and munge are missing. Install them as root with:" >&2
-        echo "    apt-get update && apt-get install -y --no-install-recommends $APT_PACKAGES" >&2
-        exit 1
-    fi
-    say "installing $APT_PACKAGES (apt)"
-    export DEBIAN_FRONTEND=noninteractive
-    if ! { apt-get update -qq && apt-get install -y -qq --no-install-recommends $APT_PACKAGES >/dev/null; }; then
-        echo "[slurm_local] cannot install SLURM: apt-get install $APT_PACKAGES failed" >&2
-        exit 1
-    fi
+    # shellcheck disable=SC2086
+    apt_install slurm_local "SLURM and munge" $APT_PACKAGES || exit 1
 }
 
 write_config() {

@@ -224,15 +224,7 @@ def missing_faces(miss_t, miss_q, n_miss, cells, cell_r, pid, acc):
         cx = w * _C[q, 0]
         cy = w * _C[q, 1]
         cz = w * _C[q, 2]
-        rx = cell_r[t, 0]
-        ry = cell_r[t, 1]
-        rz = cell_r[t, 2]
-        _acc_add(acc, p, 6, cx)
-        _acc_add(acc, p, 7, cy)
-        _acc_add(acc, p, 8, cz)
-        _acc_add(acc, p, 9, ry * cz - rz * cy)
-        _acc_add(acc, p, 10, rz * cx - rx * cz)
-        _acc_add(acc, p, 11, rx * cy - ry * cx)
+        _acc_force(acc, p, cx, cy, cz, cell_r[t, 0], cell_r[t, 1], cell_r[t, 2], 6)
 
 
 @numba.njit(inline="always")
@@ -356,13 +348,15 @@ def _acc_add(acc, p, k, v):
 
 
 @numba.njit(inline="always")
-def _acc_force(acc, p, fx, fy, fz, rx, ry, rz):
-    _acc_add(acc, p, 0, fx)
-    _acc_add(acc, p, 1, fy)
-    _acc_add(acc, p, 2, fz)
-    _acc_add(acc, p, 3, ry * fz - rz * fy)
-    _acc_add(acc, p, 4, rz * fx - rx * fz)
-    _acc_add(acc, p, 5, rx * fy - ry * fx)
+def _acc_force(acc, p, fx, fy, fz, rx, ry, rz, k0=0):
+    """Add the vector f to the fixed-point sums k0..k0+2 of particle p and its moment r x f
+    to k0+3..k0+5 (_acc_add)."""
+    _acc_add(acc, p, k0, fx)
+    _acc_add(acc, p, k0 + 1, fy)
+    _acc_add(acc, p, k0 + 2, fz)
+    _acc_add(acc, p, k0 + 3, ry * fz - rz * fy)
+    _acc_add(acc, p, k0 + 4, rz * fx - rx * fz)
+    _acc_add(acc, p, k0 + 5, rx * fy - ry * fx)
 
 
 PREFETCH = 16
