@@ -97,6 +97,18 @@ class TimeStep:
         return [pc.name for pc in self.pieces if pc.name is not None]
 
 
+def int_entry(rank, value, name) -> dict:
+    """A checkpoint record of one rank's exact integer `value` (any size below 2^124) as two
+    int64 words, columns id, NAME_hi and NAME_lo: value = hi 2^62 + lo."""
+    return {"id": np.array([rank]), f"{name}_hi": np.array([value >> 62], np.int64),
+            f"{name}_lo": np.array([value & (2**62 - 1)], np.int64)}
+
+
+def int_total(rec, name) -> int:
+    """The sum over the rows of an int_entry record (every rank's value)."""
+    return sum((int(h) << 62) + int(lo) for h, lo in zip(rec[f"{name}_hi"], rec[f"{name}_lo"]))
+
+
 def reachable_buffers(objects, barrier=frozenset()) -> dict:
     """{id: (bytes, direct)} of the numpy buffers reachable from `objects` through attributes
     of project objects (parlbm, decomposition), lists, tuples and dicts, without entering the
@@ -421,10 +433,7 @@ class FluidPhase(Phase):
         st = {"fluid/f": ("field", f.copy(f.parity)[:, 1:-1, 1:-1, 1:-1])}
         if self.table.has_open_faces():  # the mass budget of scenes with open faces (one row per rank)
             # the exact fixed-point integer (Fluid.boundary_inflow) as two int64 words
-            st["fluid/boundary_inflow"] = ("particles", {"id": np.array([run.comm.Get_rank()]),
-                                                         "inflow_hi": np.array([f.boundary_inflow >> 62], np.int64),
-                                                         "inflow_lo": np.array([f.boundary_inflow & (2**62 - 1)],
-                                                                               np.int64)})
+            st["fluid/boundary_inflow"] = ("particles", int_entry(run.comm.Get_rank(), f.boundary_inflow, "inflow"))
         return st
 
     def load_state(self, state):
@@ -432,7 +441,7 @@ class FluidPhase(Phase):
         f.copy(f.parity)[:, 1:-1, 1:-1, 1:-1] = state["fluid/f"][1]
         if "fluid/boundary_inflow" in state:  # the total goes to rank 0
             rec = state["fluid/boundary_inflow"][1]
-            total = sum((int(h) << 62) + int(lo) for h, lo in zip(rec["inflow_hi"], rec["inflow_lo"]))
+            total = int_total(rec, "inflow")
             f.boundary_inflow = total if self.run.comm.Get_rank() == 0 else 0
 
     def restored(self):
@@ -852,9 +861,7 @@ class CouplingPhase(Phase):
         st = {"coupling/mapped": ("particles", {k: np.ascontiguousarray(v[own]) for k, v in m.items()})}
         # the mass book (mass_in), one row per rank as two int64 words
         book = self.cp.book_cells_fixed + self.cp.book_links_fixed
-        st["coupling/mass_book"] = ("particles", {"id": np.array([self.run.comm.Get_rank()]),
-                                                  "book_hi": np.array([book >> 62], np.int64),
-                                                  "book_lo": np.array([book & (2**62 - 1)], np.int64)})
+        st["coupling/mass_book"] = ("particles", int_entry(self.run.comm.Get_rank(), book, "book"))
         if self.HYDRO == "averaged":  # the owned particles' (a book: every rank reads them all)
             ids = s.id[:s.n]
             if self.prev_ids is None:
@@ -889,7 +896,7 @@ class CouplingPhase(Phase):
         cp.book_cells_fixed, cp.book_links_fixed = 0, 0
         if "coupling/mass_book" in state:  # the total goes to rank 0
             rec = state["coupling/mass_book"][1]
-            total = sum((int(h) << 62) + int(lo) for h, lo in zip(rec["book_hi"], rec["book_lo"]))
+            total = int_total(rec, "book")
             cp.book_cells_fixed = total if self.run.comm.Get_rank() == 0 else 0
         s = self.granular.store
         ids = s.id[:s.n]
