@@ -169,15 +169,18 @@ class HaloExchange:
             wait_yielding(self._requests)
         self._requests = None
 
-    def start(self):
-        """Begin the exchange: post receives, pack and send the boundary layers, do self copies.
+    def start(self, local=True):
+        """Begin the exchange: post receives, pack and send the boundary layers, do self copies
+        (``local`` False: leave the ghosts whose source is this block to the caller, e.g.
+        kernels that write the periodic images themselves).
 
         Until :meth:`finish`, do not write the interior boundary layer or read the ghosts.
         Collective over the grid's communicator (every rank of the grid must call it).
         """
         self._post("fwd")
-        for dst, src in self._local["fwd"]:
-            np.copyto(dst, src)
+        if local:
+            for dst, src in self._local["fwd"]:
+                np.copyto(dst, src)
 
     def finish(self):
         """Wait for the messages of :meth:`start` and unpack them into the ghost layer.

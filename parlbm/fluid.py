@@ -28,6 +28,10 @@ def relaxation_rates(tau: float, collision: str, magic: float = TRT_MAGIC) -> tu
     return omp, 1.0 / tau_m
 
 
+NO_WRAP = np.zeros(3, dtype=np.int64)
+"""The kernels' `wrap` argument that writes no periodic images (codegen.wrap_lines)."""
+
+
 class ConstantTau:
     """One relaxation time for the whole fluid (no rheology / LES phase): the plain generated
     stream-collide kernels (kernels.codegen) and no per-cell array."""
@@ -39,8 +43,8 @@ class ConstantTau:
         self.params = np.zeros(1)
         self.clipped = np.zeros(1, dtype=np.int64)
 
-    def collide(self, parity, F, run_start, run_len, run_chunk, g):
-        self.kernels[parity](F, run_start, run_len, run_chunk, self.omp, self.omm, *g)
+    def collide(self, parity, F, run_start, run_len, run_chunk, g, wrap=NO_WRAP):
+        self.kernels[parity](F, run_start, run_len, run_chunk, wrap, self.omp, self.omm, *g)
 
     def clipped_cells(self) -> int:
         return 0
@@ -86,6 +90,7 @@ class Fluid:
             self.relax = LocalTau(self.shape, rheology, prefetch)
         self.kernels = self.relax.kernels
         self.halos = [HaloExchange(sub, self.copy(p), stencil=C) for p in (0, 1)]
+        self.wrap = NO_WRAP  # the axes whose periodic images the kernels write (kernel_wrap)
         self.rebuild()
         self.forces = np.zeros((len(table.kind), 3))
 
@@ -141,9 +146,19 @@ class Fluid:
         self.halos[self.parity].exchange()
         self.fill_walls()
 
+    def kernel_wrap(self):
+        """Let the stream-collide kernels write the periodic images on the axes where this
+        block is alone (codegen.wrap_lines), instead of the step's halo exchange copying them
+        within the block. Only for a run whose step writes the populations in the kernels
+        alone between stream-collide and halo exchange (no free surface, no coupling): cells
+        outside the runs get no images. prepare() still copies them all. Local."""
+        grid = self.sub.grid
+        self.wrap = np.array([int(grid.periodic[a] and grid.dims[a] == 1) for a in range(3)], dtype=np.int64)
+
     def start(self):
-        """Start the population halo exchange of the current copy (finish(): wait for it)."""
-        self.halos[self.parity].start()
+        """Start the population halo exchange of the current copy (finish(): wait for it);
+        the images within the block only when the kernels do not write them (kernel_wrap)."""
+        self.halos[self.parity].start(local=not self.wrap.any())
 
     def finish(self):
         self.halos[self.parity].finish()
@@ -161,7 +176,7 @@ class Fluid:
         Books the mass streamed in through open faces into `boundary_inflow` (this rank,
         fixed point)."""
         self.boundary_inflow += self.pending_inflow
-        self.relax.collide(self.parity, self.F, self.run_start, self.run_len, self.run_chunk, self.g)
+        self.relax.collide(self.parity, self.F, self.run_start, self.run_len, self.run_chunk, self.g, self.wrap)
 
     def swap(self):
         """The copy just written becomes the current one. Local."""

@@ -961,6 +961,10 @@ def build(run):
         fill = boundaries.fill_fraction(scene, run.units, run.sub)
         if _has_gas(run, fluid.fluid, fill):  # a fully filled scene pays nothing for a free surface
             phases.append(FreeSurfacePhase(fluid, run, fill))
+        elif not scene.has_particles:
+            # nothing but the kernels writes populations between stream-collide and halo
+            # exchange: they write the periodic images within the block too
+            fluid.fluid.kernel_wrap()
         fluid.start()
     if scene.has_particles:
         granular = GranularPhase(run)

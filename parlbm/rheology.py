@@ -447,12 +447,15 @@ class LocalTau:
         self.params = rheology.params()
         self.clipped = np.zeros(1, dtype=np.int64)  # cells clipped per chunk of runs, last step
 
-    def collide(self, parity, F, run_start, run_len, run_chunk, g):
+    def collide(self, parity, F, run_start, run_len, run_chunk, g, wrap=None):
+        from parlbm.fluid import NO_WRAP
+
+        wrap = NO_WRAP if wrap is None else wrap
         chunks = run_chunk.shape[0] - 1
         if self.clipped.shape[0] < chunks:
             self.clipped = np.zeros(chunks, dtype=np.int64)
         self.clipped[:] = 0
-        self.kernels[parity](F, run_start, run_len, run_chunk, self.tau_field, self.clipped, self.params, *g)
+        self.kernels[parity](F, run_start, run_len, run_chunk, wrap, self.tau_field, self.clipped, self.params, *g)
 
     def clipped_cells(self) -> int:
         return int(self.clipped.sum())

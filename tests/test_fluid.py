@@ -141,15 +141,60 @@ def test_prefetching_kernels_give_the_same_bits(rheology):
         Fp = F.copy()
         if rheology is None:
             k = stream_collide_kernels(shape, prefetch)[0]
-            k(Fp, run_start, run_len, chunk, 1.0 / 0.8, 1.0 / 0.6, 0.0, 0.0, -1e-5)
+            k(Fp, run_start, run_len, chunk, np.zeros(3, np.int64), 1.0 / 0.8, 1.0 / 0.6, 0.0, 0.0, -1e-5)
         else:
             rh = Rheology(model=rheology, tau0=0.8, tau_y=2e-5)
             k = rheology_kernels(shape, rh, prefetch)[0]
             tau = np.full(G, 0.8)
-            k(Fp, run_start, run_len, chunk, tau, np.zeros(chunk.size, dtype=np.int64), rh.params(), 0.0, 0.0, -1e-5)
+            k(Fp, run_start, run_len, chunk, np.zeros(3, np.int64), tau, np.zeros(chunk.size, dtype=np.int64), rh.params(), 0.0, 0.0, -1e-5)
         out.append(Fp)
     from parlbm.kernels import codegen
     assert "prefetch_read(F" in codegen.module_source(shape, True)
     assert "prefetch_read(F" not in codegen.module_source(shape, False)
     assert not np.array_equal(out[0], F)
     assert np.array_equal(out[0], out[1])
+
+
+@pytest.mark.parametrize("rheology", [None, "bingham"])
+def test_kernel_periodic_images_equal_the_halo_copies(rheology):
+    """A fluid-only run on one block lets the stream-collide kernels write the periodic images
+    (Fluid.kernel_wrap, codegen.wrap_lines) instead of the halo exchange's copies: the same
+    bits after 60 steps, on a box periodic in x and y with walls in z, an obstacle on the
+    periodic seam and a forced flow (runs of every length, edges and corners crossed)."""
+    from parlbm.fluid import NO_WRAP
+
+    n = 12
+    d = {"name": "wrap", "domain": {"size": [n, n - 2, 7], "dx": 1.0, "periodic": [True, True, False],
+                                     "gravity": [2e-5, 1e-5, 0.0]},
+         "time": {"end": 1e9, "dt": 1.0, "characteristic_velocity": 0.05},
+         "fluid": {"density": 1.0, "viscosity": 0.1, "collision": "trt"},
+         "boundary": {"z_max": {"type": "velocity", "value": [0.01, 0.02, 0.0]}},
+         "obstacle": [{"name": "ball", "shape": "sphere", "center": [0.5, 4.0, 3.0], "radius": 2.2}],
+         "output": {"every": 1e9, "fields": ["velocity"]}}
+    if rheology:
+        d["fluid"] = {"density": 1.0, "rheology": "bingham", "plastic_viscosity": 0.1, "yield_stress": 1e-6}
+    runs = []
+    for wrap in (True, False):
+        run = Run(scene_from_dict(d), COMM, None, progress=False)
+        assert list(run.fluid.wrap) == [1, 1, 0]
+        if not wrap:
+            run.fluid.wrap = NO_WRAP
+        run.run(60)
+        runs.append(run)
+    a, b = (r.fluid for r in runs)
+    assert a.parity == b.parity
+    # the current copy on every fluid cell and every ghost image of one (the solid slots
+    # hold the wall links' values in both)
+    from parlbm import flags
+
+    fluid = a.flag == flags.FLUID
+    assert np.array_equal(a.flag, b.flag) and fluid[0].any() and fluid[:, 0].any()
+    assert np.array_equal(a.copy(a.parity)[:, fluid], b.copy(b.parity)[:, fluid])
+    rho_a, u_a = a.moments()
+    rho_b, u_b = b.moments()
+    assert np.array_equal(rho_a, rho_b) and np.array_equal(u_a, u_b)
+    assert np.abs(u_a).max() > 1e-4  # it flows
+    # every slot the next stream-collide reads is the same: run one more step on both
+    for r in runs:
+        r.run(1)
+    assert all(np.array_equal(x, y) for x, y in zip(a.moments(), b.moments()))

@@ -152,6 +152,50 @@ def run_loop_lines(shape, src: int, dst: int, prefetch: bool, per_chunk=()) -> l
                 "            n = n0 + t"]
 
 
+def wrap_lines(shape, dst: int) -> list[str]:
+    """Kernel body lines (8-space indent, after the cells of run r): the periodic images of
+    the populations just written to copy `dst`, on the axes a where ``wrap[a]`` is 1 (periodic
+    with this block alone along them). A cell on the last interior layer of such an axis
+    writes its populations moving out through that side (c_q[a] = +1) into the ghost layer on
+    the other side as well, and the first layer those with c_q[a] = -1; a cell on two or three
+    such sides also writes the edge and corner images. These are the ghosts the halo
+    exchange's copies within the block would write (decomposition.halo, `local`), written
+    while the cell's cache lines are hot: the x faces are strided in memory (x fastest) and
+    copying them cold cost 8% of a periodic 96^3 step. Cells outside the runs (solids) get no
+    images: the wall links fill the ghost slots the kernels read."""
+    G = int(np.prod(shape))
+    N = [int(v) for v in shape]
+    st = cell_strides(shape)
+    nx, ny = N[0], N[1]
+    out = ["        if wrap[0] | wrap[1] | wrap[2]:",
+           f"            i0 = np.int64(n0 % np.uint64({nx}))",
+           f"            row = np.int64(n0 // np.uint64({nx}))",
+           f"            j = row % {ny}",
+           f"            k = row // {ny}",
+           f"            ylo = wrap[1] == 1 and j == 1",
+           f"            yhi = wrap[1] == 1 and j == {N[1] - 2}",
+           f"            zlo = wrap[2] == 1 and k == 1",
+           f"            zhi = wrap[2] == 1 and k == {N[2] - 2}",
+           "            ln = np.int64(run_len[r])",
+           "            stp = 1 if (ylo or yhi or zlo or zhi) else max(ln - 1, 1)",
+           "            for t in range(0, ln, stp):",
+           "                i = i0 + t",
+           "                xlo = wrap[0] == 1 and i == 1",
+           f"                xhi = wrap[0] == 1 and i == {N[0] - 2}",
+           "                if xlo or xhi or ylo or yhi or zlo or zhi:",
+           "                    n = n0 + np.uint64(t)"]
+    for q in range(1, 19):
+        axes = [a for a in range(3) if C[q][a] != 0]
+        base = (dst * 19 + q) * G
+        for m in range(1, 1 << len(axes)):
+            sub = [a for b, a in enumerate(axes) if m >> b & 1]
+            cond = " and ".join("xyz"[a] + ("hi" if C[q][a] > 0 else "lo") for a in sub)
+            off = sum(int(C[q][a]) * (N[a] - 2) * st[a] for a in sub)
+            out += [f"                    if {cond}:",
+                    f"                        F[n + np.uint64({base - off})] = F[n + np.uint64({base})]"]
+    return out
+
+
 def _stream_collide_src(name: str, shape, src: int, dst: int, prefetch: bool) -> str:
     """TRT (BGK when omm == omp) with Guo forcing of the body acceleration g (force rho*g).
 
@@ -163,15 +207,17 @@ def _stream_collide_src(name: str, shape, src: int, dst: int, prefetch: bool) ->
     sx, sy, sz = cell_strides(shape)
     L = [
         "@numba.njit(parallel=True, cache=True)",
-        f"def {name}(F, run_start, run_len, chunk, omp, omm, gx, gy, gz):",
-        f'    """Reads F[{src}-copy] at pull neighbours; writes F[{dst}-copy] of run cells.',
-        '    Threads take chunks of runs [chunk[c], chunk[c+1]) holding about equal cell counts."""',
+        f"def {name}(F, run_start, run_len, chunk, wrap, omp, omm, gx, gy, gz):",
+        f'    """Reads F[{src}-copy] at pull neighbours; writes F[{dst}-copy] of run cells and their',
+        '    periodic images on the axes wrap[a] = 1 (codegen.wrap_lines). Threads take chunks of',
+        '    runs [chunk[c], chunk[c+1]) holding about equal cell counts."""',
         "    sp = 1.0 - 0.5 * omp",
         "    sm = 1.0 - 0.5 * omm",
     ]
     L.extend(run_loop_lines(shape, src, dst, prefetch))
     L.extend(pull_and_moments_lines(shape, src))
     L.extend(collide_lines(G, dst))
+    L.extend(wrap_lines(shape, dst))
     return "\n".join(L) + "\n"
 
 

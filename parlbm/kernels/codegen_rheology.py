@@ -26,7 +26,7 @@ from __future__ import annotations
 import hashlib
 import os
 
-from parlbm.kernels.codegen import collide_lines, load_generated, pull_and_moments_lines, run_loop_lines
+from parlbm.kernels.codegen import collide_lines, load_generated, pull_and_moments_lines, run_loop_lines, wrap_lines
 from parlbm.lattice import C
 from parlbm import rheology as _rheology
 from parlbm.rheology import newton_modes
@@ -64,7 +64,7 @@ def _kernel_src(name: str, shape, src: int, dst: int, model: str, bgk: bool, les
     G = nx * ny * nz
     L = [
         "@numba.njit(parallel=True, cache=True, error_model='numpy')",
-        f"def {name}(F, run_start, run_len, chunk, tau, clipped, params, gx, gy, gz):",
+        f"def {name}(F, run_start, run_len, chunk, wrap, tau, clipped, params, gx, gy, gz):",
         f'    """Reads F[{src}-copy] at pull neighbours; writes F[{dst}-copy] and tau of run cells;',
         '    clipped[c] = clipped cells of chunk c. Rheology: ' + model + (" + LES" if les else "")
         + (", BGK" if bgk else ", TRT") + '."""',
@@ -101,6 +101,7 @@ def _kernel_src(name: str, shape, src: int, dst: int, model: str, bgk: bool, les
     a("            sp = 1.0 - 0.5 * omp")
     a("            sm = 1.0 - 0.5 * omm")
     L.extend(collide_lines(G, dst))
+    L.extend(wrap_lines(shape, dst))
     a("      clipped[c] = cnt")
     return "\n".join(L) + "\n"
 
