@@ -91,15 +91,16 @@ def _dambreak3d_scene(n: int, precision: str, full: bool = False, viscosity: flo
     return scene_from_dict(d)
 
 
-def _dambreak_scene(n: int, precision: str):
-    """The dam-break scene (jobs/scenes/dam_break.toml) at dx = 0.5 m / (4 n), 8 cells thick."""
+def _dambreak_scene(n: int, precision: str, more=()):
+    """The dam-break scene (jobs/scenes/dam_break.toml) at dx = 0.5 m / (4 n), 8 cells thick
+    (`more`: further overrides)."""
     from parlbm.scene import load_scene
 
     path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "jobs", "scenes", "dam_break.toml")
     dx = 0.5 / (4 * n)  # n = 128: 512 x 8 x 164 cells
     return load_scene(path, [f"domain.dx={dx!r}", f"numerics.precision=\"{precision}\"",
                              f"domain.size=[0.5, {8 * dx!r}, {round(0.16 / dx) * dx!r}]",
-                             f"fluid.fill[0].max=[0.0572, {8 * dx!r}, 0.1144]"])
+                             f"fluid.fill[0].max=[0.0572, {8 * dx!r}, 0.1144]", *more])
 
 
 def time_case(case: str, n: int, precision: str, steps: int, comm=None) -> dict:
@@ -112,6 +113,8 @@ def time_case(case: str, n: int, precision: str, steps: int, comm=None) -> dict:
     from parlbm.scene import scene_from_dict
 
     comm = comm or MPI.COMM_WORLD
+    if case.startswith("balance"):
+        return time_balance(case, n, comm)
     if case == "dambreak":
         scene = _dambreak_scene(n, precision)
     elif case in ("dambreak3d", "tank3d"):
@@ -164,6 +167,53 @@ def time_case(case: str, n: int, precision: str, steps: int, comm=None) -> dict:
     if case != "dambreak3d_run":
         res["bare_kernel_seconds_per_step"] = bare / steps
         res["full_step_vs_bare_kernel"] = bare / el  # > 1 would mean the full step is faster
+    return res
+
+
+BALANCE = "{ every = 100, threshold = 1.1 }"  # the balanced case's parallel.balance
+
+
+def time_balance(case: str, n: int, comm) -> dict:
+    """The dam break of case `dambreak` (jobs/scenes/dam_break.toml at dx = 0.5 m / (4 n), 8
+    cells thick: 512 x 8 x 164 cells at n = 128), the whole run after its first step, in
+    which the surge crosses the tank and hits its far wall: `balance_static` on equal slabs, `balance_on` with the load
+    balancer (parallel.balance = BALANCE). Wall seconds, and the time-averaged imbalance: the
+    largest rank's work over the mean (the time in exchanges left out, as in series.csv's
+    `imbalance`) summed over the run, and the balancer's own average over its checks (the
+    first steps after each re-split, which load or compile kernels, left out of both).
+    Collective."""
+    from parlbm.runner import Run
+
+    on = case == "balance_on"
+    run = Run(_dambreak_scene(n, "float64", [f"parallel.balance={BALANCE}"] if on else []), comm, None,
+              progress=False)
+    bal = None
+    if on and comm.Get_size() > 1:
+        from parlbm.balancer import Balancer
+
+        bal = Balancer(run, log=False).attach()
+    run.run(1)  # the first step loads (or compiles) the kernels of the initial blocks: not timed
+    from parlbm.simulation import Schedule
+
+    active = [comm.allreduce(run._active_cells())]  # every 100 steps: MLUPS by the trapezoid rule
+    run.sim.add_callback(Schedule.every_steps(100), lambda sim: active.append(comm.allreduce(run._active_cells())))
+    comm.Barrier()
+    t = time.perf_counter()
+    run.run(run.units.steps - 1)  # one call: the balancer sees the steps left (its horizon)
+    comm.Barrier()
+    el = time.perf_counter() - t
+    updates = 100 * (sum(active) - 0.5 * (active[0] + active[-1]))
+    work = np.array(comm.allgather(run.compute_seconds))
+    cells = max(int(run.sub.shape.prod()), 1)
+    res = {"case": case, "n": n, "precision": "float64", "ranks": comm.Get_size(),
+           "threads": numba.get_num_threads(), "steps": run.sim.step, "seconds": el,
+           "seconds_per_step": el / (run.sim.step - 1), "mlups": updates / el / 1e6,
+           "bytes_per_cell": comm.allreduce(sum(b for _, b in run.memory())) / comm.allreduce(cells),
+           "imbalance": float(work.max() / work.mean())}
+    if bal is not None:
+        res.update({"balance": BALANCE, "rebalance_count": len(bal.history), "resplit_seconds": bal.seconds,
+                    "first_step_seconds": bal.first_step_seconds, "balancer_mean_imbalance": bal.mean_imbalance(),
+                    "final_cuts": [list(c) for c in run.grid.cuts]})
     return res
 
 
@@ -325,6 +375,11 @@ def main_bench(args) -> int:
     plan.append(("dambreak3d", "float64", 2, 1, n))
     for case in ("coupled0", "coupled10", "coupled30"):  # the coupled step against the fluid alone
         plan.append((case, "float64", 1, 1, COUPLED_N))
+    # the load balancer on the shipped dam break: 1 rank x all cores, 2 ranks static and
+    # balanced, and 4 ranks of one thread each (oversubscribed on a 2-core machine)
+    plan.append(("balance_static", "float64", 1, cores, n))
+    for ranks in (2, 4):
+        plan += [("balance_static", "float64", ranks, 1, n), ("balance_on", "float64", ranks, 1, n)]
     if args.quick:  # a smoke test of every kind of case, well under 30 s: one MPI run, no 2n, no whole run
         plan = [("periodic", "float64", 1, cores, n), ("periodic", "float32", 1, cores, n),
                 ("walled", "float64", 1, cores, n), ("periodic", "float64", 2, 1, n),
@@ -354,6 +409,12 @@ def main_bench(args) -> int:
         r["roofline_mlups"] = bw_all * 1e9 / (2 * Q * itemsize) / 1e6
         r["roofline_fraction"] = r["mlups"] / r["roofline_mlups"]
         res["cases"].append(r)
+        if "imbalance" in r:
+            more = (f"; {r['rebalance_count']} re-splits ({r['resplit_seconds']:.2f} s, first steps after them "
+                    f"{r['first_step_seconds']:.2f} s), the balancer's average {r['balancer_mean_imbalance']}"
+                    if "rebalance_count" in r else "")
+            print(f"  {case} on {ranks} x {r['threads']}: {r['seconds']:.1f} s, imbalance {r['imbalance']:.3f}{more}",
+                  flush=True)
         print(f"  {case:14s} {size:4d} {prec:7s} {ranks:5d} {r['threads']:3d} {r['mlups']:7.1f} "
               f"{r['roofline_fraction']:8.0%} {1e3 * r['seconds_per_step']:8.2f} {r['bytes_per_cell']:7.0f} "
               f"{r.get('full_step_vs_bare_kernel', float('nan')):7.2f}", flush=True)
@@ -376,6 +437,12 @@ def main_bench(args) -> int:
         ("freesurface3d_run_cost_per_cell_same_tank", key("tank3d"), key("dambreak3d_run"), "mlups"),
         ("freesurface3d_cost_per_cell_same_tank_2n", key("tank3d", 2 * n), key("dambreak3d", 2 * n), "mlups"),
     ]
+    # the balanced dam break: wall seconds of static / balanced on 2 ranks, and of 1 rank x all
+    # cores / 2 balanced ranks (> 1: the balanced ranks are faster)
+    ratios += [("balance_speedup_2_ranks", key("balance_static", n, 2, 1), key("balance_on", n, 2, 1), "seconds"),
+               ("balance_2_ranks_vs_threads", key("balance_static", n, 1, cores), key("balance_on", n, 2, 1), "seconds"),
+               ("balance_speedup_4_ranks_oversubscribed", key("balance_static", n, 4, 1), key("balance_on", n, 4, 1),
+                "seconds")]
     # the coupled step against the fluid-only step on the same lattice (seconds per step)
     for frac in (10, 30):
         ratios.append((f"coupled{frac}_vs_fluid_step", key(f"coupled{frac}", COUPLED_N, 1, 1),

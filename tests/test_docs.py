@@ -187,3 +187,32 @@ def test_user_docs_carry_no_development_history_words():
     for doc, text in _texts():
         for word in ("session", "sessions"):
             assert not re.search(rf"\b{word}\b", text, flags=re.I), f"{doc.name} says '{word}'"
+
+
+def test_slump_plot_script_reads_a_snapshot(tmp_path):
+    """docs/plots/slump_profile.py on a synthetic planar slump whose height follows the
+    thin-layer limit exactly: it finds the footprint and prints band errors within 2%."""
+    pytest.importorskip("matplotlib")
+    import json
+
+    import h5py
+    import numpy as np
+
+    dx, tau_y, rho, L = 1e-3, 5.0, 1000.0, 0.1
+    x = (np.arange(150) + 0.5) * dx
+    h = np.sqrt(2 * tau_y * np.clip(L - x, 0, None) / (rho * 9.81))
+    nz = 20
+    z = np.arange(nz) * dx
+    fill = np.clip((h[:, None] - z[None, :]) / dx, 0, 1)  # (x, z) liquid fraction of each cell
+    fill = np.repeat(fill[:, None, :], 4, axis=1)
+    (tmp_path / "snapshots").mkdir()
+    with h5py.File(tmp_path / "snapshots" / "00000010.h5", "w") as f:
+        f["fields/fill"] = fill
+        f.attrs["dx"] = dx
+    (tmp_path / "run.json").write_text(json.dumps({"scene": {"fluid": {"yield_stress": tau_y, "density": rho}}}))
+    r = subprocess.run([sys.executable, str(REPO / "docs" / "plots" / "slump_profile.py"), str(tmp_path), "--planar"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    line = next(ln for ln in r.stdout.splitlines() if ln.startswith("thin-layer limit"))
+    assert float(line.rsplit("mean", 1)[1].strip().rstrip("%")) < 2.0, line
+    assert (tmp_path / "slump_profile.png").stat().st_size > 0

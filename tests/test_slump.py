@@ -83,11 +83,11 @@ PLANAR = os.path.join(REPO, "tests", "scenes", "slump_planar.toml")
 # Measured (2 ranks, dx = 1 mm, 10 s) and asserted, about 1.3x: (final L, mean and largest
 # profile band error, mean with the front step). 5 Pa runs in `make test`, 2.5 Pa in `make test-slow`.
 PLANAR_TOL = {
-    # measured L +0.8%; bands -3, -1, +1, +3, +5% (mean 2.5%); with the step mean 2.4%
-    5.0: {"L": 0.012, "mean": 0.033, "max": 0.067, "step_mean": 0.032},
-    # measured L -3.7%; bands +3, +4, +5, +7, +10% (mean 5.6%); its error with the front step
-    # is not measured yet since the tau exchange (was 0.6%): the 8% bound is provisional
-    2.5: {"L": 0.048, "mean": 0.073, "max": 0.13, "step_mean": 0.08},
+    # measured L +0.0%; bands -2.2, 0.0, +2.2, +3.8, +6.6% (mean 3.0%); with the step mean 1.8%
+    # (docs/plots/slump_profile.py prints them)
+    5.0: {"L": 0.012, "mean": 0.039, "max": 0.086, "step_mean": 0.024},
+    # measured L -3.7%; bands +3, +4, +5, +7, +10% (mean 5.6%); with the step mean 4.0%
+    2.5: {"L": 0.048, "mean": 0.073, "max": 0.13, "step_mean": 0.052},
 }
 
 

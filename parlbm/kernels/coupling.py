@@ -314,6 +314,12 @@ def _link_force(q, fin, fout, ux, uy, uz, galilean, rho_ref):
 @numba.njit(inline="always")
 def _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque):
     fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean, 0.0)
+    _add_force_torque(force, torque, p, fx, fy, fz, rx, ry, rz)
+
+
+@numba.njit(inline="always")
+def _add_force_torque(force, torque, p, fx, fy, fz, rx, ry, rz):
+    """force[p] += f and torque[p] += r x f."""
     force[p, 0] += fx
     force[p, 1] += fy
     force[p, 2] += fz
@@ -521,12 +527,7 @@ def covered_transfer(F, base, G, shape, lo, period, cells, cell_p, n, px, mass, 
         rx = _nearest(lo[0] + i + 0.5 - px[p, 0], period[0])
         ry = _nearest(lo[1] + j + 0.5 - px[p, 1], period[1])
         rz = _nearest(lo[2] + k + 0.5 - px[p, 2], period[2])
-        impulse[p, 0] += jx
-        impulse[p, 1] += jy
-        impulse[p, 2] += jz
-        impulse_torque[p, 0] += ry * jz - rz * jy
-        impulse_torque[p, 1] += rz * jx - rx * jz
-        impulse_torque[p, 2] += rx * jy - ry * jx
+        _add_force_torque(impulse, impulse_torque, p, jx, jy, jz, rx, ry, rz)
         _acc_force(acc, p, jx, jy, jz, rx, ry, rz)
 
 
@@ -782,12 +783,7 @@ def _add_force(p, fx, fy, fz, at, px, period, force, torque):
     rx = _nearest(at[0] - px[p, 0], period[0])
     ry = _nearest(at[1] - px[p, 1], period[1])
     rz = _nearest(at[2] - px[p, 2], period[2])
-    force[p, 0] += fx
-    force[p, 1] += fy
-    force[p, 2] += fz
-    torque[p, 0] += ry * fz - rz * fy
-    torque[p, 1] += rz * fx - rx * fz
-    torque[p, 2] += rx * fy - ry * fx
+    _add_force_torque(force, torque, p, fx, fy, fz, rx, ry, rz)
 
 
 @numba.njit(cache=True)

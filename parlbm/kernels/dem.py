@@ -86,19 +86,33 @@ def gear_predict(n, dt, x, v, gx, w, gw, q, gq):
             gx[i, 0, a] = r2 + 3.0 * r3 + 6.0 * r4 + 10.0 * r5
             gx[i, 1, a] = r3 + 4.0 * r4 + 10.0 * r5
             gx[i, 2, a] = r4 + 5.0 * r5
-            r0, r1, r2, r3, r4, r5 = w[i, a], gw[i, 0, a], gw[i, 1, a], gw[i, 2, a], gw[i, 3, a], gw[i, 4, a]
-            w[i, a] = r0 + r1 + r2 + r3 + r4 + r5
-            gw[i, 0, a] = r1 + 2.0 * r2 + 3.0 * r3 + 4.0 * r4 + 5.0 * r5
-            gw[i, 1, a] = r2 + 3.0 * r3 + 6.0 * r4 + 10.0 * r5
-            gw[i, 2, a] = r3 + 4.0 * r4 + 10.0 * r5
-            gw[i, 3, a] = r4 + 5.0 * r5
+            _predict_first_order(w, gw, i, a)
         for a in range(4):
-            r0, r1, r2, r3, r4, r5 = q[i, a], gq[i, 0, a], gq[i, 1, a], gq[i, 2, a], gq[i, 3, a], gq[i, 4, a]
-            q[i, a] = r0 + r1 + r2 + r3 + r4 + r5
-            gq[i, 0, a] = r1 + 2.0 * r2 + 3.0 * r3 + 4.0 * r4 + 5.0 * r5
-            gq[i, 1, a] = r2 + 3.0 * r3 + 6.0 * r4 + 10.0 * r5
-            gq[i, 2, a] = r3 + 4.0 * r4 + 10.0 * r5
-            gq[i, 3, a] = r4 + 5.0 * r5
+            _predict_first_order(q, gq, i, a)
+
+
+@njit(inline="always")
+def _predict_first_order(y, gy, i, a):
+    """Gear (Pascal-triangle) prediction of a first-order variable y and its scaled
+    derivatives gy[i, 0..4, a]."""
+    r0, r1, r2, r3, r4, r5 = y[i, a], gy[i, 0, a], gy[i, 1, a], gy[i, 2, a], gy[i, 3, a], gy[i, 4, a]
+    y[i, a] = r0 + r1 + r2 + r3 + r4 + r5
+    gy[i, 0, a] = r1 + 2.0 * r2 + 3.0 * r3 + 4.0 * r4 + 5.0 * r5
+    gy[i, 1, a] = r2 + 3.0 * r3 + 6.0 * r4 + 10.0 * r5
+    gy[i, 2, a] = r3 + 4.0 * r4 + 10.0 * r5
+    gy[i, 3, a] = r4 + 5.0 * r5
+
+
+@njit(inline="always")
+def _correct_first_order(y, gy, i, a, d, c1):
+    """Gear correction of a first-order variable y (its scaled derivatives gy) by the
+    difference d between the computed and the predicted first derivative times dt."""
+    y[i, a] += c1[0] * d
+    gy[i, 0, a] += d
+    gy[i, 1, a] += c1[2] * d
+    gy[i, 2, a] += c1[3] * d
+    gy[i, 3, a] += c1[4] * d
+    gy[i, 4, a] += c1[5] * d
 
 
 @njit(parallel=True, cache=True)
@@ -121,26 +135,14 @@ def gear_correct(n, dt, x, v, gx, w, gw, q, gq, m, inertia, f, t, hf, ht, g, cx,
         tt = (t[i, 0] + ht[i, 0], t[i, 1] + ht[i, 1], t[i, 2] + ht[i, 2])
         al = _angular_acceleration(q[i], w[i], tt, inertia[i])
         for a in range(3):
-            d = dt * al[a] - gw[i, 0, a]
-            w[i, a] += c1[0] * d
-            gw[i, 0, a] += d
-            gw[i, 1, a] += c1[2] * d
-            gw[i, 2, a] += c1[3] * d
-            gw[i, 3, a] += c1[4] * d
-            gw[i, 4, a] += c1[5] * d
+            _correct_first_order(w, gw, i, a, dt * al[a] - gw[i, 0, a], c1)
         # dq/dt = 1/2 (0, w) * q with the corrected w
         qw, qx, qy, qz = q[i, 0], q[i, 1], q[i, 2], q[i, 3]
         wx, wy, wz = w[i, 0], w[i, 1], w[i, 2]
         dq = (0.5 * (-wx * qx - wy * qy - wz * qz), 0.5 * (wx * qw + wy * qz - wz * qy),
               0.5 * (wy * qw + wz * qx - wx * qz), 0.5 * (wz * qw + wx * qy - wy * qx))
         for a in range(4):
-            d = dt * dq[a] - gq[i, 0, a]
-            q[i, a] += c1[0] * d
-            gq[i, 0, a] += d
-            gq[i, 1, a] += c1[2] * d
-            gq[i, 2, a] += c1[3] * d
-            gq[i, 3, a] += c1[4] * d
-            gq[i, 4, a] += c1[5] * d
+            _correct_first_order(q, gq, i, a, dt * dq[a] - gq[i, 0, a], c1)
         s = 1.0 / math.sqrt(q[i, 0] ** 2 + q[i, 1] ** 2 + q[i, 2] ** 2 + q[i, 3] ** 2)
         for a in range(4):
             q[i, a] *= s
