@@ -176,13 +176,14 @@ BALANCE = "{ every = 100, threshold = 1.1 }"  # the balanced case's parallel.bal
 def time_balance(case: str, n: int, comm) -> dict:
     """The dam break of case `dambreak` (jobs/scenes/dam_break.toml at dx = 0.5 m / (4 n), 8
     cells thick: 512 x 8 x 164 cells at n = 128), the whole run after its first step, in
-    which the surge crosses the tank and hits its far wall: `balance_static` on equal slabs, `balance_on` with the load
-    balancer (parallel.balance = BALANCE). Wall seconds, and the time-averaged imbalance: the
+    which the surge crosses the tank and hits its far wall: `balance_static` on equal slabs,
+    `balance_on` with the load balancer (parallel.balance = BALANCE). Wall seconds, and the time-averaged imbalance: the
     largest rank's work over the mean (the time in exchanges left out, as in series.csv's
     `imbalance`) summed over the run, and the balancer's own average over its checks (the
     first steps after each re-split, which load or compile kernels, left out of both).
     Collective."""
     from parlbm.runner import Run
+    from parlbm.simulation import Schedule
 
     on = case == "balance_on"
     run = Run(_dambreak_scene(n, "float64", [f"parallel.balance={BALANCE}"] if on else []), comm, None,
@@ -193,8 +194,6 @@ def time_balance(case: str, n: int, comm) -> dict:
 
         bal = Balancer(run, log=False).attach()
     run.run(1)  # the first step loads (or compiles) the kernels of the initial blocks: not timed
-    from parlbm.simulation import Schedule
-
     active = [comm.allreduce(run._active_cells())]  # every 100 steps: MLUPS by the trapezoid rule
     run.sim.add_callback(Schedule.every_steps(100), lambda sim: active.append(comm.allreduce(run._active_cells())))
     comm.Barrier()
@@ -375,7 +374,7 @@ def main_bench(args) -> int:
     plan.append(("dambreak3d", "float64", 2, 1, n))
     for case in ("coupled0", "coupled10", "coupled30"):  # the coupled step against the fluid alone
         plan.append((case, "float64", 1, 1, COUPLED_N))
-    # the load balancer on the shipped dam break: 1 rank x all cores, 2 ranks static and
+    # the load balancer on the dam break of case dambreak: 1 rank x all cores, 2 ranks static and
     # balanced, and 4 ranks of one thread each (oversubscribed on a 2-core machine)
     plan.append(("balance_static", "float64", 1, cores, n))
     for ranks in (2, 4):
