@@ -80,6 +80,7 @@ class Coupling:
         G = self.G
         self.pid = np.full(G, -1, dtype=np.int32)
         self.stamp = np.zeros(G, dtype=np.int64)
+        self.tcell = np.full(G, -1, dtype=np.int32)  # surface cell index of a particle cell (build_links)
         self.epoch = 0
         self.cells = np.zeros(64, dtype=np.int64)
         self.n_cells = 0
@@ -289,21 +290,24 @@ class Coupling:
             self._surf_prev = self.surf[:self.n_surf].copy()
         return n_cov + n_unc > 0
 
-    def _alloc_links(self, cap, mcap=64):
+    def _alloc_links(self, cap, mcap=64, xcap=64):
         self.link_x = np.zeros(cap, dtype=np.int64)
         self.link_q = np.zeros(cap, dtype=np.int8)
         self.link_t = np.zeros(cap, dtype=np.int32)
         self.miss_t = np.zeros(mcap, dtype=np.int32)  # the missing faces (kernels.coupling.build_links)
         self.miss_q = np.zeros(mcap, dtype=np.int8)
+        self.link_cells = np.zeros(xcap, dtype=np.int64)  # scratch of build_links: the links' fluid cells
         self.n_miss = 0
 
     def _build_links(self):
-        m, nm = kc.build_links(self.surf, self.surf_ijk, self.n_surf, self.flag_flat, self.pid, self.dims,
-                               self.link_x, self.link_q, self.link_t, self.miss_t, self.miss_q, self.fs)
-        if m > self.link_x.shape[0] or nm > self.miss_t.shape[0]:
-            self._alloc_links(max(m, 2 * self.link_x.shape[0]), max(nm, 2 * self.miss_t.shape[0]))
-            m, nm = kc.build_links(self.surf, self.surf_ijk, self.n_surf, self.flag_flat, self.pid, self.dims,
-                                   self.link_x, self.link_q, self.link_t, self.miss_t, self.miss_q, self.fs)
+        args = (self.surf, self.surf_ijk, self.n_surf, self.flag_flat, self.pid, self.dims)
+        while True:  # twice at most after a growth: the fluid cells bound the links
+            m, nm, nxc = kc.build_links(*args, self.link_x, self.link_q, self.link_t, self.miss_t, self.miss_q,
+                                        self.fs, self.tcell, self.link_cells)
+            if m <= self.link_x.shape[0] and nm <= self.miss_t.shape[0] and nxc <= self.link_cells.shape[0]:
+                break
+            self._alloc_links(max(m, 2 * self.link_x.shape[0]), max(nm, 2 * self.miss_t.shape[0]),
+                              max(nxc, 2 * self.link_cells.shape[0]))
         self.n_miss = nm
         return m
 

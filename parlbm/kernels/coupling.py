@@ -151,62 +151,100 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
 
 
 @numba.njit(cache=True)
-def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link_t, miss_t, miss_q, fs):
-    """Moving bounce-back links: for each direction q and particle cell y = cells[t] (the
-    surface cells of map_cells, with their local (i, j, k)) whose cell x = y + c_q is an
+def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link_t, miss_t, miss_q, fs, tcell,
+                xbuf):
+    """Moving bounce-back links: for each particle cell y = cells[t] (the surface cells of
+    map_cells, with their local (i, j, k)) and direction q whose cell x = y + c_q is an
     interior FLUID or INTERFACE cell (with a free surface, `fs`, also a GAS cell: the surface
     moves past a particle without a change of its cells, and fill_and_force skips the links
-    of the cells that are gas at each step), the link (x, q, t): x pulls q from the particle slot
-    (q, y). Order: q, then the cells in list order (so that the fill and the force read each
-    population array in about increasing cell order). A link is 13 bytes (x int64, q int8,
-    t int32): the particle, lever arm and wall velocity come from the cell t (link_geometry).
+    of the cells that are gas at each step), the link (x, q, t): x pulls q from the particle
+    slot (q, y). A link is 13 bytes (x int64, q int8, t int32): the particle, lever arm and
+    wall velocity come from the cell t (link_geometry).
+
+    Order: by fluid cell x (in the order the surface cells reach them), then by particle,
+    then by q. So the links of one fluid cell and one particle are consecutive, in a fixed
+    order: fill_and_force sums them in floating point and rounds the sum to fixed point once.
+    A fluid cell is on one rank, so the sums do not depend on the decomposition.
 
     Also the missing faces (t, q): y interior, x neither liquid nor a cell of y's particle
     (pid): a wall, an obstacle or another particle the particle touches (see missing_faces).
-    Writes the arrays up to their capacities; returns the numbers of links and of missing
-    faces (more than a capacity: grow the arrays and call again)."""
+
+    tcell (G, int32, -1 where unset): scratch, left with tcell[cells[t]] = t and -1 at the
+    fluid cells of links. xbuf (int64): scratch for the fluid cells. Writes the arrays up to
+    their capacities; returns the numbers of links, of missing faces and of fluid cells (more
+    than a capacity: grow the arrays and call again)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     cap = link_x.shape[0]
     mcap = miss_t.shape[0]
-    m = 0
+    xcap = xbuf.shape[0]
     nm = 0
-    for q in range(1, 19):
-        cqx = _C[q, 0]
-        cqy = _C[q, 1]
-        cqz = _C[q, 2]
-        o = cqx + cqy * nx + cqz * nx * ny
-        for t in range(n_cells):
-            i0 = cell_ijk[t, 0]
-            j0 = cell_ijk[t, 1]
-            k0 = cell_ijk[t, 2]
-            i = i0 + cqx
-            j = j0 + cqy
-            k = k0 + cqz
-            x = cells[t] + o
-            if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
-                if i < 0 or i > nx - 1 or j < 0 or j > ny - 1 or k < 0 or k > nz - 1:
-                    continue
-                f = flag[x]
-                if f == FLUID or f == INTERFACE or (fs and f == GAS):
+    nxc = 0
+    for t in range(n_cells):
+        tcell[cells[t]] = t
+    for t in range(n_cells):
+        y = cells[t]
+        i0 = cell_ijk[t, 0]
+        j0 = cell_ijk[t, 1]
+        k0 = cell_ijk[t, 2]
+        ghost = i0 < 1 or i0 > nx - 2 or j0 < 1 or j0 > ny - 2 or k0 < 1 or k0 > nz - 2
+        for q in range(1, 19):
+            i = i0 + _C[q, 0]
+            j = j0 + _C[q, 1]
+            k = k0 + _C[q, 2]
+            if i < 0 or i > nx - 1 or j < 0 or j > ny - 1 or k < 0 or k > nz - 1:
+                continue
+            x = y + _C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny
+            f = flag[x]
+            if f == FLUID or f == INTERFACE or (fs and f == GAS):
+                if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
                     continue  # another block's link
-            else:
-                f = flag[x]
-                if f == FLUID or f == INTERFACE or (fs and f == GAS):
-                    if m < cap:
-                        link_x[m] = x
-                        link_q[m] = q
-                        link_t[m] = t
-                    m += 1
-                    continue
-            if i0 < 1 or i0 > nx - 2 or j0 < 1 or j0 > ny - 2 or k0 < 1 or k0 > nz - 2:
+                if tcell[x] != -2:
+                    if nxc < xcap:
+                        xbuf[nxc] = x
+                        tcell[x] = -2  # collected
+                    nxc += 1
+                continue
+            if ghost:
                 continue  # the face of a ghost cell: its owner's
-            if f == PARTICLE and pid[x] == pid[cells[t]]:
+            if f == PARTICLE and pid[x] == pid[y]:
                 continue
             if nm < mcap:
                 miss_t[nm] = t
                 miss_q[nm] = q
             nm += 1
-    return m, nm
+    m = 0
+    done = np.zeros(19, np.bool_)
+    for s in range(min(nxc, xcap)):
+        x = xbuf[s]
+        tcell[x] = -1
+        n_here = 0
+        for q in range(1, 19):
+            y = x - (_C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny)
+            t = tcell[y]
+            done[q] = flag[y] != PARTICLE or t < 0 or t >= n_cells or cells[t] != y
+            if not done[q]:
+                n_here += 1
+        while n_here > 0:  # one particle at a time, the lowest index first, q ascending
+            p = np.int64(-1)
+            for q in range(1, 19):
+                if not done[q]:
+                    py = np.int64(pid[x - (_C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny)])
+                    if p < 0 or py < p:
+                        p = py
+            for q in range(1, 19):
+                if done[q]:
+                    continue
+                y = x - (_C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny)
+                if pid[y] != p:
+                    continue
+                done[q] = True
+                n_here -= 1
+                if m < cap:
+                    link_x[m] = x
+                    link_q[m] = q
+                    link_t[m] = tcell[y]
+                m += 1
+    return m, nm, nxc
 
 
 @numba.njit(cache=True)
@@ -378,10 +416,17 @@ def _q(v):
 
 
 @numba.njit(inline="always")
-def _loc_add(loc, k, v):
-    h, low = _q(v)
-    loc[k] += h
-    loc[NC + k] += low
+def _group_add(acc, p, fx, fy, fz, tx, ty, tz, s12, wh, wl):
+    """Add one fluid cell's links to particle p's fixed-point sums (fill_and_force)."""
+    _acc_add(acc, p, 0, fx)
+    _acc_add(acc, p, 1, fy)
+    _acc_add(acc, p, 2, fz)
+    _acc_add(acc, p, 3, tx)
+    _acc_add(acc, p, 4, ty)
+    _acc_add(acc, p, 5, tz)
+    _acc_add(acc, p, 12, s12)
+    acc[p, 13] += wh  # w_q, rounded like _q, from tables
+    acc[p, NC + 13] += wl
 
 
 @numba.njit(cache=True)
@@ -401,9 +446,11 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
       3-5   its torque r x dF,
       12    (f_in + f_out) / 2,
       13    w_q,
-    (6-11, w_q c_qb and w_q r x c_qb, come from the missing faces: missing_faces)
-    summed in a local buffer while consecutive links belong to one particle (links come by
-    direction, then by cell in particle order). Over a particle's whole surface the sums 6-11
+    (6-11, w_q c_qb and w_q r x c_qb, come from the missing faces: missing_faces). The links
+    of one fluid cell and one particle come together (build_links): they are summed in
+    floating point in q order, and each sum is rounded to fixed point once (a fluid cell is
+    on one rank: the same bits on any decomposition). Measured at 30% solids (64^3, 198k
+    links, 1 thread): 6.8 ms with a rounding per link, see docs/performance.md for now. Over a particle's whole surface the sums 6-11
     are zero (a discrete closed surface); where it touches a wall or another particle they
     are not, and dF carries the absolute pressure rho / 3 on the other faces only
     (Coupling.corrected). force and torque (n, 3) get the sums 0-5.
@@ -413,7 +460,7 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
     kernels.boundary.link_forces: the dry side has no links to balance the absolute pressure);
     the mass a link moves into an interface cell, weighted by its fill fs_phi[x] (a film
     against the particle, as the free surface weights an interface-interface link), is added
-    to its tracked mass fs_mass[x] now (a fluid cell's mass is its populations': it gets its
+    to its tracked mass fs_mass[x] now (a cell's links summed first) (a fluid cell's mass is its populations': it gets its
     links' mass when it next streams).
 
     Returns (dm, hi, lo, phi_, plo): (hi, lo) the fixed-point sum of all links' mass, (phi_,
@@ -422,34 +469,55 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
     sy = nx
     sz = nx * ny
     acc[:] = 0
-    loc = np.zeros(2 * NC, np.int64)
     dm = 0.0
     hi = np.int64(0)
     lo = np.int64(0)
     phi_ = np.int64(0)
     plo = np.int64(0)
     scale = 2.0 ** MASS_EXP
-    cur = -1
-    for l in range(n_links):
-        if l + PREFETCH < n_links:
-            xa = link_x[l + PREFETCH]
-            qa = np.int64(link_q[l + PREFETCH])
-            prefetch_read(F, base + _OPP[qa] * G + xa)
-            prefetch_write(F, base + qa * G + xa - (_C[qa, 0] + _C[qa, 1] * sy + _C[qa, 2] * sz))
-        x = link_x[l]
-        fx_ = FLUID
-        if fs:
-            fx_ = flag[x]
-            if fx_ == GAS:
-                continue
-        q = np.int64(link_q[l])
-        p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
-        if p != cur:
-            if cur >= 0:
-                for k in range(2 * NC):
-                    acc[cur, k] += loc[k]
-                    loc[k] = 0
-            cur = p
+    rho_ref = rho_gas if fs else 0.0
+    gx = np.int64(-1)  # the group (fluid cell, particle) being summed, its flag and sums
+    gp = np.int64(-1)
+    gf = FLUID
+    sfx = sfy = sfz = stx = sty = stz = s12 = sd = 0.0
+    wh = np.int64(0)
+    wl = np.int64(0)
+    for l in range(n_links + 1):
+        new = True
+        if l < n_links:
+            if l + PREFETCH < n_links:
+                xa = link_x[l + PREFETCH]
+                qa = np.int64(link_q[l + PREFETCH])
+                prefetch_read(F, base + _OPP[qa] * G + xa)
+                prefetch_write(F, base + qa * G + xa - (_C[qa, 0] + _C[qa, 1] * sy + _C[qa, 2] * sz))
+            x = link_x[l]
+            fx_ = FLUID
+            if fs:
+                fx_ = flag[x]
+                if fx_ == GAS:
+                    continue
+            q = np.int64(link_q[l])
+            p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
+            new = x != gx or p != gp
+        if new and gp >= 0:  # the last group is complete: round its sums once
+            _group_add(acc, gp, sfx, sfy, sfz, stx, sty, stz, s12, wh, wl)
+            if gf == INTERFACE:
+                fs_mass[gx] += sd
+            dm += sd
+            v = np.int64(np.rint(sd * scale))
+            h = v >> 26
+            hi += h
+            lo += v - (h << 26)
+            if gf == FLUID:
+                phi_ += h
+                plo += v - (h << 26)
+        if l == n_links:
+            break
+        if new:
+            gx, gp, gf = x, p, fx_
+            sfx = sfy = sfz = stx = sty = stz = s12 = sd = 0.0
+            wh = np.int64(0)
+            wl = np.int64(0)
         cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
         fin = F[base + _OPP[q] * G + x]
         fout = fin + 6.0 * _W[q] * rho_w * cu
@@ -457,28 +525,17 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         d = fout - fin  # exact (Sterbenz): the mass this link moves
         if fx_ == INTERFACE:
             d = d * fs_phi[x]
-            fs_mass[x] += d
-        dm += d
-        v = np.int64(np.rint(d * scale))
-        h = v >> 26
-        hi += h
-        lo += v - (h << 26)
-        if fx_ == FLUID:
-            phi_ += h
-            plo += v - (h << 26)
-        fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean, rho_gas if fs else 0.0)
-        _loc_add(loc, 0, fx)
-        _loc_add(loc, 1, fy)
-        _loc_add(loc, 2, fz)
-        _loc_add(loc, 3, ry * fz - rz * fy)
-        _loc_add(loc, 4, rz * fx - rx * fz)
-        _loc_add(loc, 5, rx * fy - ry * fx)
-        _loc_add(loc, 12, 0.5 * (fin + fout))
-        loc[13] += WH[q]  # w_q, rounded like _q, from tables
-        loc[NC + 13] += WL[q]
-    if cur >= 0:
-        for k in range(2 * NC):
-            acc[cur, k] += loc[k]
+        sd += d
+        fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean, rho_ref)
+        sfx += fx
+        sfy += fy
+        sfz += fz
+        stx += ry * fz - rz * fy
+        sty += rz * fx - rx * fz
+        stz += rx * fy - ry * fx
+        s12 += 0.5 * (fin + fout)
+        wh += WH[q]
+        wl += WL[q]
     hs = 2.0 ** (26 - FORCE_EXP)
     ls = 2.0 ** -FORCE_EXP
     for p in range(force.shape[0]):
