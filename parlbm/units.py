@@ -465,7 +465,8 @@ def coupling_bytes(scene, dx, G, touch) -> int:
     cell, surface and covered lists, sized to the particles' bounding boxes of (d / dx + 2)^3
     cells (88 bytes a cell of the bound; 60 on average, fitted on the coupled scenes); five
     links of 13 bytes per surface cell and the links' fluid cells (8 bytes, about one per
-    surface cell, in a list that grows by doubling). Within 9% on 1, 2 and 3 ranks (tests/test_memory.py)."""
+    surface cell, in a list that grows by doubling: 28 bytes, fitted). Within 10% on 1, 2 and
+    3 ranks (tests/test_memory.py)."""
     P = scene.particles
     box = area = 0.0
     n = 0
@@ -481,7 +482,7 @@ def coupling_bytes(scene, dx, G, touch) -> int:
         n += 1
     n = max(n, 1)
     surface = touch * math.pi * (area / n) / dx ** 2
-    return int(25 * G + 60 * touch * box / n + (5 * 13 + 12) * surface)
+    return int(25 * G + 60 * touch * box / n + (5 * 13 + 28) * surface)
 
 
 def particle_rows(scene, cuts, dx) -> tuple[int, int]:

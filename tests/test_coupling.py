@@ -397,3 +397,47 @@ def test_rows_renumbered_by_id_and_unwrapped_positions():
         cells = f[:, i, j, k]
         u = (cells[:, None] * np.array(__import__("parlbm.lattice").lattice.C)).sum(0) / cells.sum()
         assert np.allclose(u, v[::-1][p], atol=1e-12)
+
+
+def test_links_grouped_by_fluid_cell_and_particle():
+    """build_links gives every link (an interior liquid cell x, a direction q with x - c_q a
+    particle cell) once, grouped by (x, particle) with q ascending and the group's first link
+    marked (fill_and_force rounds a group's sums once): against a brute-force enumeration, for
+    two spheres 1.4 cells apart (fluid cells between them see both) and one across the
+    periodic seam."""
+    from parlbm.lattice import C
+
+    fl = periodic_fluid(24)
+    cp = Coupling(fl, ShapeTable())
+    X = np.array([[8.3, 12.1, 11.7], [16.7, 12.4, 11.9], [1.2, 3.5, 20.0]])
+    n = len(X)
+    cp.map(X, np.tile(ROT0, (n, 1)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, np.int64),
+           np.array([3.5, 3.5, 4.0]))
+    m = cp.n_links
+    lx, lq, lt = cp.link_x[:m], cp.link_q[:m].astype(np.int64), cp.link_t[:m]
+    q = lq & kc.QMASK
+    flag, pid = cp.flag_flat, cp.pid
+    nx, ny, nz = (int(v) for v in cp.dims)
+    expect = set()
+    for z in range(1, nz - 1):
+        for y in range(1, ny - 1):
+            for xi in range(1, nx - 1):
+                x = xi + nx * (y + ny * z)
+                if flag[x] != FLUID:
+                    continue
+                for k in range(1, 19):
+                    yc = x - (C[k][0] + C[k][1] * nx + C[k][2] * nx * ny)
+                    if flag[yc] == PARTICLE:
+                        expect.add((x, k, yc))
+    got = [(int(a), int(b), int(cp.surf[t])) for a, b, t in zip(lx, q, lt)]
+    assert len(got) == len(set(got)) and set(got) == expect
+    p = pid[cp.surf[lt]]
+    first = lq != q
+    new_group = np.ones(m, bool)
+    new_group[1:] = (lx[1:] != lx[:-1]) | (p[1:] != p[:-1])
+    assert np.array_equal(first, new_group)
+    gid = np.cumsum(first)
+    assert len(set(zip(lx[first], p[first]))) == gid[-1]  # a group is never split
+    assert np.all((np.diff(q) > 0) | first[1:])  # q ascending within a group
+    both = [x for x in set(lx.tolist()) if len(set(p[lx == x].tolist())) > 1]
+    assert both  # fluid cells between the two spheres link to both

@@ -150,6 +150,10 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
     return n_new, n_surf, n_cov, n_unc
 
 
+FIRST = 32  # added to link_q on the first link of a group (build_links)
+QMASK = 31
+
+
 @numba.njit(cache=True)
 def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link_t, miss_t, miss_q, fs, tcell,
                 xbuf):
@@ -162,9 +166,10 @@ def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link
     wall velocity come from the cell t (link_geometry).
 
     Order: by fluid cell x (in the order the surface cells reach them), then by particle,
-    then by q. So the links of one fluid cell and one particle are consecutive, in a fixed
-    order: fill_and_force sums them in floating point and rounds the sum to fixed point once.
-    A fluid cell is on one rank, so the sums do not depend on the decomposition.
+    then by q. So the links of one fluid cell and one particle (a group) are consecutive, in
+    a fixed order: fill_and_force sums them in floating point and rounds the sum to fixed
+    point once. A fluid cell is on one rank, so the sums do not depend on the decomposition.
+    The first link of a group has FIRST added to its q (q = link_q & QMASK).
 
     Also the missing faces (t, q): y interior, x neither liquid nor a cell of y's particle
     (pid): a wall, an obstacle or another particle the particle touches (see missing_faces).
@@ -212,38 +217,50 @@ def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link
                 miss_t[nm] = t
                 miss_q[nm] = q
             nm += 1
+    off = np.empty(19, np.int64)
+    for q in range(19):
+        off[q] = _C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny
+    qs = np.empty(18, np.int64)  # one fluid cell's links: q, surface cell, particle
+    ts = np.empty(18, np.int64)
+    ps = np.empty(18, np.int64)
     m = 0
-    done = np.zeros(19, np.bool_)
     for s in range(min(nxc, xcap)):
         x = xbuf[s]
         tcell[x] = -1
         n_here = 0
+        p_lo = np.int64(1 << 62)
+        p_hi = np.int64(-1)
         for q in range(1, 19):
-            y = x - (_C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny)
+            y = x - off[q]
+            if flag[y] != PARTICLE:
+                continue
             t = tcell[y]
-            done[q] = flag[y] != PARTICLE or t < 0 or t >= n_cells or cells[t] != y
-            if not done[q]:
-                n_here += 1
+            if t < 0 or t >= n_cells or cells[t] != y:
+                continue
+            p = np.int64(pid[y])
+            qs[n_here] = q
+            ts[n_here] = t
+            ps[n_here] = p
+            n_here += 1
+            p_lo = min(p_lo, p)
+            p_hi = max(p_hi, p)
+        p = p_lo
         while n_here > 0:  # one particle at a time, the lowest index first, q ascending
-            p = np.int64(-1)
-            for q in range(1, 19):
-                if not done[q]:
-                    py = np.int64(pid[x - (_C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny)])
-                    if p < 0 or py < p:
-                        p = py
-            for q in range(1, 19):
-                if done[q]:
-                    continue
-                y = x - (_C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny)
-                if pid[y] != p:
-                    continue
-                done[q] = True
-                n_here -= 1
-                if m < cap:
-                    link_x[m] = x
-                    link_q[m] = q
-                    link_t[m] = tcell[y]
-                m += 1
+            first = FIRST
+            nxt = np.int64(1 << 62)
+            for u in range(n_here):
+                if ps[u] == p:
+                    if m < cap:
+                        link_x[m] = x
+                        link_q[m] = qs[u] | first
+                        link_t[m] = ts[u]
+                    first = 0
+                    m += 1
+                elif ps[u] > p:
+                    nxt = min(nxt, ps[u])
+            if p == p_hi:
+                break
+            p = nxt
     return m, nm, nxc
 
 
@@ -296,7 +313,7 @@ def fill_moving_links(F, base, G, shape, link_x, link_q, link_t, n_links, cells,
     sz = nx * ny
     for l in range(n_links):
         x = link_x[l]
-        q = np.int64(link_q[l])
+        q = np.int64(link_q[l]) & QMASK
         p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
         cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
         F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)] = F[base + _OPP[q] * G + x] + \
@@ -325,7 +342,7 @@ def link_forces(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_
     torque[:] = 0.0
     for l in range(n_links):
         x = link_x[l]
-        q = np.int64(link_q[l])
+        q = np.int64(link_q[l]) & QMASK
         p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
         fin = F[base + _OPP[q] * G + x]
         fout = F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)]
@@ -476,55 +493,88 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
     plo = np.int64(0)
     scale = 2.0 ** MASS_EXP
     rho_ref = rho_gas if fs else 0.0
-    gx = np.int64(-1)  # the group (fluid cell, particle) being summed, its flag and sums
+    gx = np.int64(-1)  # the group (fluid cell, particle) being summed (gp -1: none), its flag and sums
     gp = np.int64(-1)
     gf = FLUID
     sfx = sfy = sfz = stx = sty = stz = s12 = sd = 0.0
     wh = np.int64(0)
     wl = np.int64(0)
+    Rx = Ry = Rz = Ux = Uy = Uz = wx = wy = wz = 0.0
+    # per direction: where a link's two populations are (relative to its fluid cell), as
+    # unsigned offsets (no negative-index checks), the wall term and the half vector c_q / 2
+    src = np.empty(19, np.uint64)
+    dst = np.empty(19, np.uint64)
+    w6 = np.empty(19)
+    for k in range(19):
+        src[k] = np.uint64(base + _OPP[k] * G)
+        dst[k] = np.uint64(base + k * G - (_C[k, 0] + _C[k, 1] * sy + _C[k, 2] * sz))
+        w6[k] = 6.0 * _W[k] * rho_w
     for l in range(n_links + 1):
-        new = True
+        first = True
+        q = np.int64(0)
         if l < n_links:
             if l + PREFETCH < n_links:
                 xa = link_x[l + PREFETCH]
-                qa = np.int64(link_q[l + PREFETCH])
-                prefetch_read(F, base + _OPP[qa] * G + xa)
-                prefetch_write(F, base + qa * G + xa - (_C[qa, 0] + _C[qa, 1] * sy + _C[qa, 2] * sz))
+                qa = np.int64(link_q[l + PREFETCH]) & QMASK
+                prefetch_read(F, src[qa] + np.uint64(xa))
+                prefetch_write(F, dst[qa] + np.uint64(xa))
+            qq = np.int64(link_q[l])
+            q = qq & QMASK
+            first = qq != q
+        if first:
+            if gp >= 0:  # the last group is complete: round its sums once
+                _group_add(acc, gp, sfx, sfy, sfz, stx, sty, stz, s12, wh, wl)
+                if gf == INTERFACE:
+                    fs_mass[gx] += sd
+                dm += sd
+                v = np.int64(np.rint(sd * scale))
+                h = v >> 26
+                hi += h
+                lo += v - (h << 26)
+                if gf == FLUID:
+                    phi_ += h
+                    plo += v - (h << 26)
+                gp = -1
+            if l == n_links:
+                break
             x = link_x[l]
-            fx_ = FLUID
-            if fs:
-                fx_ = flag[x]
-                if fx_ == GAS:
-                    continue
-            q = np.int64(link_q[l])
-            p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
-            new = x != gx or p != gp
-        if new and gp >= 0:  # the last group is complete: round its sums once
-            _group_add(acc, gp, sfx, sfy, sfz, stx, sty, stz, s12, wh, wl)
-            if gf == INTERFACE:
-                fs_mass[gx] += sd
-            dm += sd
-            v = np.int64(np.rint(sd * scale))
-            h = v >> 26
-            hi += h
-            lo += v - (h << 26)
-            if gf == FLUID:
-                phi_ += h
-                plo += v - (h << 26)
-        if l == n_links:
-            break
-        if new:
-            gx, gp, gf = x, p, fx_
+            fx_ = flag[x] if fs else FLUID
+            if fx_ == GAS:
+                continue  # its links too (gp stays -1)
+            # the group's particle, the lever arm R of the fluid cell's centre (that of the
+            # particle cell + c_q) and the particle's velocity there
+            t0 = link_t[l]
+            gx, gp, gf = x, np.int64(pid[cells[t0]]), fx_
+            Rx = cell_r[t0, 0] + _C[q, 0]
+            Ry = cell_r[t0, 1] + _C[q, 1]
+            Rz = cell_r[t0, 2] + _C[q, 2]
+            wx, wy, wz = pw[gp, 0], pw[gp, 1], pw[gp, 2]
+            Ux = pv[gp, 0] + wy * Rz - wz * Ry
+            Uy = pv[gp, 1] + wz * Rx - wx * Rz
+            Uz = pv[gp, 2] + wx * Ry - wy * Rx
             sfx = sfy = sfz = stx = sty = stz = s12 = sd = 0.0
             wh = np.int64(0)
             wl = np.int64(0)
+        elif gp < 0:
+            continue
+        # the link midpoint: r = R - c_q / 2, u_b = v + omega x r = U - omega x c_q / 2
+        hx = 0.5 * _C[q, 0]
+        hy = 0.5 * _C[q, 1]
+        hz = 0.5 * _C[q, 2]
+        rx = Rx - hx
+        ry = Ry - hy
+        rz = Rz - hz
+        ux = Ux - (wy * hz - wz * hy)
+        uy = Uy - (wz * hx - wx * hz)
+        uz = Uz - (wx * hy - wy * hx)
         cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
-        fin = F[base + _OPP[q] * G + x]
-        fout = fin + 6.0 * _W[q] * rho_w * cu
-        F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)] = fout
+        ux_ = np.uint64(gx)
+        fin = F[src[q] + ux_]
+        fout = fin + w6[q] * cu
+        F[dst[q] + ux_] = fout
         d = fout - fin  # exact (Sterbenz): the mass this link moves
-        if fx_ == INTERFACE:
-            d = d * fs_phi[x]
+        if gf == INTERFACE:
+            d = d * fs_phi[gx]
         sd += d
         fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean, rho_ref)
         sfx += fx
