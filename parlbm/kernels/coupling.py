@@ -450,12 +450,8 @@ def _group_add(acc, p, fx, fy, fz, tx, ty, tz, s12, wh, wl):
 def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, rho_w, galilean,
                    force, torque, acc, fs, flag, rho_gas, fs_mass, fs_phi):
     """fill_moving_links and link_forces in one pass over the links (one visit of each link's
-    two populations instead of two). Returns (dm, hi, lo): the mass the next streaming moves
-    from the particles into the fluid through the links, the sum over links of (slot value -
-    f*_qb(x)) in link order, and the same as a fixed-point integer hi 2^26 + lo in units of
-    2^-MASS_EXP (each link's term rounded: integer sums are exact in any order, so a sum over
-    ranks does not depend on the decomposition). The two cache lines of the link PREFETCH
-    ahead are asked for (kernels.prefetch).
+    two populations instead of two). The two cache lines of the link PREFETCH ahead are
+    asked for (kernels.prefetch).
 
     acc (n, 2 NC) int64, zeroed first: per particle, in fixed point (_acc_add), the sums over
     its links of
@@ -464,24 +460,28 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
       12    (f_in + f_out) / 2,
       13    w_q,
     (6-11, w_q c_qb and w_q r x c_qb, come from the missing faces: missing_faces). The links
-    of one fluid cell and one particle come together (build_links): they are summed in
-    floating point in q order, and each sum is rounded to fixed point once (a fluid cell is
-    on one rank: the same bits on any decomposition). Measured at 30% solids (64^3, 198k
-    links, 1 thread): 6.8 ms with a rounding per link, see docs/performance.md for now. Over a particle's whole surface the sums 6-11
-    are zero (a discrete closed surface); where it touches a wall or another particle they
-    are not, and dF carries the absolute pressure rho / 3 on the other faces only
-    (Coupling.corrected). force and torque (n, 3) get the sums 0-5.
+    of one fluid cell and one particle (a group, build_links) are summed in floating point in
+    q order, and each sum is rounded to fixed point once: integer sums are exact in any
+    order and a fluid cell is on one rank, so the sums have the same bits on any
+    decomposition. The group's particle, the lever arm R of its fluid cell and the
+    particle's velocity there are read once; a link's midpoint is R - c_q / 2. Over a
+    particle's whole surface the sums 6-11 are zero (a discrete closed surface); where it
+    touches a wall or another particle they are not, and dF carries the absolute pressure
+    rho / 3 on the other faces only (Coupling.corrected). force and torque (n, 3) get the
+    sums 0-5.
 
     With a free surface (`fs`): the links of cells that are gas now are skipped (no slot, no
     force, no mass); dF is relative to the gas pressure rho_gas / 3 (as the walls' forces,
     kernels.boundary.link_forces: the dry side has no links to balance the absolute pressure);
-    the mass a link moves into an interface cell, weighted by its fill fs_phi[x] (a film
-    against the particle, as the free surface weights an interface-interface link), is added
-    to its tracked mass fs_mass[x] now (a cell's links summed first) (a fluid cell's mass is its populations': it gets its
-    links' mass when it next streams).
+    the mass a group moves into an interface cell, each link's weighted by the cell's fill
+    fs_phi[x] (a film against the particle, as the free surface weights an
+    interface-interface link), is added to its tracked mass fs_mass[x] now (a fluid cell's
+    mass is its populations': it gets its links' mass when it next streams).
 
-    Returns (dm, hi, lo, phi_, plo): (hi, lo) the fixed-point sum of all links' mass, (phi_,
-    plo) that of the links of fluid cells (pending until the next streaming)."""
+    Returns (dm, hi, lo, phi_, plo): dm the mass the next streaming moves from the particles
+    into the fluid through the links (the sum of slot value - f*_qb(x)); (hi, lo) the same
+    as a fixed-point integer hi 2^26 + lo in units of 2^-MASS_EXP, each group's sum rounded;
+    (phi_, plo) that of the links of fluid cells (pending until the next streaming)."""
     nx, ny = shape[0], shape[1]
     sy = nx
     sz = nx * ny
