@@ -193,15 +193,12 @@ def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link
         k0 = cell_ijk[t, 2]
         ghost = i0 < 1 or i0 > nx - 2 or j0 < 1 or j0 > ny - 2 or k0 < 1 or k0 > nz - 2
         for q in range(1, 19):
-            i = i0 + _C[q, 0]
-            j = j0 + _C[q, 1]
-            k = k0 + _C[q, 2]
-            if i < 0 or i > nx - 1 or j < 0 or j > ny - 1 or k < 0 or k > nz - 1:
+            x = _neighbour(y, i0, j0, k0, q, nx, ny, nz, 0)
+            if x < 0:
                 continue
-            x = y + _C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny
             f = flag[x]
             if f == FLUID or f == INTERFACE or (fs and f == GAS):
-                if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
+                if _neighbour(y, i0, j0, k0, q, nx, ny, nz, 1) < 0:
                     continue  # another block's link
                 if tcell[x] != -2:
                     if nxc < xcap:
