@@ -275,6 +275,8 @@ class Coupling:
                   self.flag_flat, self.stamp, self.epoch, self.rho_flat, self.px, self.pv, self.pw,
                   self.refill_mode, self.unc_mass, self.imp_force, self.imp_torque, self.acc_imp, self.fs,
                   self.fs_mass, self.fs_phi)
+        if fl.wrap.any():  # the kernels write the other cells' periodic images (Fluid.kernel_wrap)
+            kc.wrap_images(fl.F, base, self.G, self.dims, fl.wrap, self._unc, n_unc)
         self.book_covered += float(np.sum(self.cov_mass[:n_cov]))
         self.book_uncovered += float(np.sum(self.unc_mass[:n_unc]))
         scale = 2.0 ** kc.MASS_EXP  # each cell's mass rounded: a sum over ranks in any order is exact

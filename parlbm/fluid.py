@@ -150,8 +150,10 @@ class Fluid:
         """Let the stream-collide kernels write the periodic images on the axes where this
         block is alone (codegen.wrap_lines), instead of the step's halo exchange copying them
         within the block. Only for a run whose step writes the populations in the kernels
-        alone between stream-collide and halo exchange (no free surface, no coupling): cells
-        outside the runs get no images. prepare() still copies them all. Local."""
+        alone between stream-collide and halo exchange, or also in the coupling's refill,
+        which writes its cells' images (kernels.coupling.wrap_images); not with a free
+        surface. Cells outside the runs get no images. prepare() still copies them all.
+        Local."""
         grid = self.sub.grid
         self.wrap = np.array([int(grid.periodic[a] and grid.dims[a] == 1) for a in range(3)], dtype=np.int64)
 

@@ -961,9 +961,10 @@ def build(run):
         fill = boundaries.fill_fraction(scene, run.units, run.sub)
         if _has_gas(run, fluid.fluid, fill):  # a fully filled scene pays nothing for a free surface
             phases.append(FreeSurfacePhase(fluid, run, fill))
-        elif not scene.has_particles:
-            # nothing but the kernels writes populations between stream-collide and halo
-            # exchange: they write the periodic images within the block too
+        else:
+            # between stream-collide and halo exchange only the kernels and the coupling's
+            # refill write populations: the kernels write the periodic images within the
+            # block too, the refill those of its cells (kernels.coupling.wrap_images)
             fluid.fluid.kernel_wrap()
         fluid.start()
     if scene.has_particles:

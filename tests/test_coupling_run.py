@@ -221,3 +221,34 @@ def test_richardson_zaki_exponent():
     u_st = 2 / 9 * 500.0 * 9.81 * 0.004 ** 2 / 1.0
     assert abs(n - 4.46) < 0.3, (n, v / u_st)
     assert abs(math.exp(a) / u_st - 0.75) < 0.05
+
+
+def test_kernel_periodic_images_with_particles_equal_the_halo_copies():
+    """A coupled run on one block lets the stream-collide kernels write the periodic images
+    (Fluid.kernel_wrap) and the refill those of the cells it refills
+    (kernels.coupling.wrap_images): the same bits as the halo exchange's copies after 150
+    steps of a sphere launched along the periodic seam (covering and uncovering cells on
+    the first and last layers of x and y), in its trajectory, forces and fluid."""
+    from parlbm.fluid import NO_WRAP
+
+    path = scene_file(LAUNCH, "launch")
+    sets = ["particles.particle[0].position=[0.029, 0.0305, 0.016]", "particles.particle[0].velocity=[0.15, 0.1, 0.0]"]
+    runs = []
+    for wrap in (True, False):
+        run = make(path, sets)
+        assert list(run.fluid.wrap) == [1, 1, 0]
+        if not wrap:
+            run.fluid.wrap = NO_WRAP
+        run.run(150)
+        runs.append(run)
+    a, b = runs
+    ga, gb = (next(ph for ph in r.phases if ph.name == "granular").granular.store for r in runs)
+    assert np.array_equal(ga.x[:ga.n], gb.x[:gb.n]) and np.array_equal(ga.v[:ga.n], gb.v[:gb.n])
+    assert ga.x[0, 0] - 0.029 > 0.001 and ga.x[0, 0] + 0.004 > 0.032  # it moved, on the seam
+    ca, cb = (next(ph for ph in r.phases if ph.name == "coupling").cp for r in runs)
+    assert ca.book_uncovered != 0.0  # cells were refilled
+    fa, fb = a.fluid, b.fluid
+    assert np.array_equal(fa.flag, fb.flag)
+    rho_a, u_a = fa.moments()
+    rho_b, u_b = fb.moments()
+    assert np.array_equal(rho_a, rho_b) and np.array_equal(u_a, u_b)

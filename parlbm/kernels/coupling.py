@@ -648,6 +648,53 @@ def _neighbour(x, i, j, k, q, nx, ny, nz, edge):
 
 
 @numba.njit(cache=True)
+def wrap_images(F, base, G, shape, wrap, cells, n):
+    """The periodic images within the block of the cells just refilled (cells[:n], the
+    uncovered ones; ghosts skipped), in copy `base`, on the axes a where wrap[a] is 1 (the
+    stream-collide kernels write the other cells' images: codegen.wrap_lines, with the same
+    rule): a cell on the last interior layer of such an axis writes its populations moving
+    out through that side into the ghost layer on the other side, the first layer those
+    moving out through the low side, and a cell on two such sides the edge image too."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    st = np.array([1, nx, nx * ny], np.int64)
+    lo = np.zeros(3, np.bool_)
+    hi = np.zeros(3, np.bool_)
+    for t in range(n):
+        x = cells[t]
+        i, j, k = _cell_ijk(x, nx, ny)
+        if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
+            continue
+        pos = (i, j, k)
+        on = False
+        for a in range(3):
+            lo[a] = wrap[a] == 1 and pos[a] == 1
+            hi[a] = wrap[a] == 1 and pos[a] == shape[a] - 2
+            on = on or lo[a] or hi[a]
+        if not on:
+            continue
+        for q in range(1, 19):
+            a0 = -1
+            a1 = -1
+            for a in range(3):
+                if _C[q, a] != 0:
+                    if a0 < 0:
+                        a0 = a
+                    else:
+                        a1 = a
+            s0 = hi[a0] if _C[q, a0] > 0 else lo[a0]
+            s1 = a1 >= 0 and (hi[a1] if _C[q, a1] > 0 else lo[a1])
+            o0 = _C[q, a0] * (shape[a0] - 2) * st[a0]
+            o1 = _C[q, a1] * (shape[a1] - 2) * st[a1] if a1 >= 0 else 0
+            src = base + q * G + x
+            if s0:
+                F[src - o0] = F[src]
+            if s1:
+                F[src - o1] = F[src]
+            if s0 and s1:
+                F[src - o0 - o1] = F[src]
+
+
+@numba.njit(cache=True)
 def classify_uncovered(shape, cells, n, flag, stamp, epoch, phi):
     """With a free surface: the kind of each cell a particle just uncovered (cells[:n], flag
     FLUID from map_cells, stamp -epoch), from the flags of its 18 neighbours before this map
