@@ -175,13 +175,16 @@ def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link
     (pid): a wall, an obstacle or another particle the particle touches (see missing_faces).
 
     tcell (G, int32, -1 where unset): scratch, left with tcell[cells[t]] = t and -1 at the
-    fluid cells of links. xbuf (int64): scratch for the fluid cells. Writes the arrays up to
+    fluid cells of links (during the build -2 - the mask of their links' directions). xbuf (int64): scratch for the fluid cells. Writes the arrays up to
     their capacities; returns the numbers of links, of missing faces and of fluid cells (more
     than a capacity: grow the arrays and call again)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     cap = link_x.shape[0]
     mcap = miss_t.shape[0]
     xcap = xbuf.shape[0]
+    off = np.empty(19, np.int64)
+    for q in range(19):
+        off[q] = _C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny
     nm = 0
     nxc = 0
     for t in range(n_cells):
@@ -192,48 +195,54 @@ def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link
         j0 = cell_ijk[t, 1]
         k0 = cell_ijk[t, 2]
         ghost = i0 < 1 or i0 > nx - 2 or j0 < 1 or j0 > ny - 2 or k0 < 1 or k0 > nz - 2
+        # two cells or more inside the ghosted block's faces: every neighbour is interior
+        deep = 2 <= i0 <= nx - 3 and 2 <= j0 <= ny - 3 and 2 <= k0 <= nz - 3
+        pid_y = pid[y]
         for q in range(1, 19):
-            x = _neighbour(y, i0, j0, k0, q, nx, ny, nz, 0)
-            if x < 0:
-                continue
+            if deep:
+                x = y + off[q]
+            else:
+                x = _neighbour(y, i0, j0, k0, q, nx, ny, nz, 0)
+                if x < 0:
+                    continue
             f = flag[x]
-            if f == FLUID or f == INTERFACE or (fs and f == GAS):
-                if _neighbour(y, i0, j0, k0, q, nx, ny, nz, 1) < 0:
+            if f == PARTICLE:
+                if pid[x] == pid_y or ghost:
+                    continue
+            elif f == FLUID or f == INTERFACE or (fs and f == GAS):
+                if not deep and _neighbour(y, i0, j0, k0, q, nx, ny, nz, 1) < 0:
                     continue  # another block's link
-                if tcell[x] != -2:
+                v = tcell[x]
+                if v <= -2:  # collected: add the bit of q (reached once, from y = x - c_q)
+                    tcell[x] = v - (1 << q)
+                else:
                     if nxc < xcap:
                         xbuf[nxc] = x
-                        tcell[x] = -2  # collected
+                        tcell[x] = -2 - (1 << q)
                     nxc += 1
                 continue
-            if ghost:
+            elif ghost:
                 continue  # the face of a ghost cell: its owner's
-            if f == PARTICLE and pid[x] == pid[y]:
-                continue
             if nm < mcap:
                 miss_t[nm] = t
                 miss_q[nm] = q
             nm += 1
-    off = np.empty(19, np.int64)
-    for q in range(19):
-        off[q] = _C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny
     qs = np.empty(18, np.int64)  # one fluid cell's links: q, surface cell, particle
     ts = np.empty(18, np.int64)
     ps = np.empty(18, np.int64)
     m = 0
     for s in range(min(nxc, xcap)):
         x = xbuf[s]
+        mask = -2 - np.int64(tcell[x])
         tcell[x] = -1
         n_here = 0
         p_lo = np.int64(1 << 62)
         p_hi = np.int64(-1)
         for q in range(1, 19):
+            if not (mask >> q) & 1:
+                continue
             y = x - off[q]
-            if flag[y] != PARTICLE:
-                continue
             t = tcell[y]
-            if t < 0 or t >= n_cells or cells[t] != y:
-                continue
             p = np.int64(pid[y])
             qs[n_here] = q
             ts[n_here] = t
