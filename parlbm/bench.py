@@ -243,11 +243,17 @@ def _coupled_scene(fraction: float, precision: str):
     return scene_from_dict(sc)
 
 
+COUPLED_ROUNDS = 5  # a coupled case and the fluid alone alternate in rounds of steps / 5 steps
+
+
 def time_coupled(case: str, precision: str, steps: int) -> dict:
     """Seconds per step of a coupled run (case coupled10, coupled30: 10% and 30% solids) and of
     the fluid alone on the same lattice (coupled0), one rank, after a warm-up of 10 steps,
     with the time of each piece of the step (where the time goes: mapping, links, force sums
-    and lubrication, DEM)."""
+    and lubrication, DEM). A coupled case also runs the fluid alone, in alternating rounds
+    (COUPLED_ROUNDS), and gives `vs_fluid_step`: the median over the rounds of the ratio of
+    their seconds per step, each ratio within a few seconds (the host's speed drifts by 15-30%
+    between minutes)."""
     from mpi4py import MPI
 
     from parlbm.runner import Run
@@ -255,17 +261,33 @@ def time_coupled(case: str, precision: str, steps: int) -> dict:
     frac = int(case[len("coupled"):]) / 100
     run = Run(_coupled_scene(frac, precision), MPI.COMM_SELF, None, progress=False)
     run.run(10)
+    ref = None
+    if frac > 0:
+        ref = Run(_coupled_scene(0.0, precision), MPI.COMM_SELF, None, progress=False)
+        ref.run(10)
+    per = max(steps // COUPLED_ROUNDS, 4)
+    steps = per * COUPLED_ROUNDS
     before = run.step_seconds()
-    t = time.perf_counter()
-    run.run(steps)
-    el = time.perf_counter() - t
+    el, ratios, fluid = 0.0, [], []
+    for _ in range(COUPLED_ROUNDS):
+        t = time.perf_counter()
+        run.run(per)
+        dt = time.perf_counter() - t
+        el += dt
+        if ref is not None:
+            t = time.perf_counter()
+            ref.run(per)
+            fluid.append((time.perf_counter() - t) / per)
+            ratios.append(dt / per / fluid[-1])
     after = run.step_seconds()
     pieces = {k: (after[k] - before.get(k, 0.0)) / steps for k in after if after[k] - before.get(k, 0.0) > 0}
     active = run._active_cells()
     return {"case": case, "n": COUPLED_N, "precision": precision, "ranks": 1, "threads": numba.get_num_threads(),
             "steps": steps, "seconds": el, "seconds_per_step": el / steps, "active_cells": active,
             "mlups": active * steps / el / 1e6, "particles": run.particle_count,
-            "bytes_per_cell": sum(b for _, b in run.memory()) / COUPLED_N ** 3, "pieces_per_step": pieces}
+            "bytes_per_cell": sum(b for _, b in run.memory()) / COUPLED_N ** 3, "pieces_per_step": pieces,
+            **({"vs_fluid_step": float(np.median(ratios)), "vs_fluid_step_rounds": ratios,
+                "fluid_seconds_per_step": float(np.median(fluid))} if ratios else {})}
 
 
 def _bare_kernel_seconds(run, steps, comm) -> float:
@@ -442,12 +464,17 @@ def main_bench(args) -> int:
                ("balance_2_ranks_vs_threads", key("balance_static", n, 1, cores), key("balance_on", n, 2, 1), "seconds"),
                ("balance_speedup_4_ranks_oversubscribed", key("balance_static", n, 4, 1), key("balance_on", n, 4, 1),
                 "seconds")]
-    # the coupled step against the fluid-only step on the same lattice (seconds per step)
+    # the coupled step against the fluid-only step on the same lattice (seconds per step; the
+    # coupled cases measure it themselves, alternating with the fluid alone: below)
     for frac in (10, 30):
         ratios.append((f"coupled{frac}_vs_fluid_step", key(f"coupled{frac}", COUPLED_N, 1, 1),
                        key("coupled0", COUPLED_N, 1, 1), "seconds_per_step"))
     by = {(c["case"], c["n"], c["ranks"], c["threads"]): c for c in res["cases"] if c["precision"] == "float64"}
     summary = {name: by[num][field] / by[den][field] for name, num, den, field in ratios if num in by and den in by}
+    for frac in (10, 30):  # measured in alternating rounds, when the case ran (time_coupled)
+        c = by.get(key(f"coupled{frac}", COUPLED_N, 1, 1), {})
+        if "vs_fluid_step" in c:
+            summary[f"coupled{frac}_vs_fluid_step"] = c["vs_fluid_step"]
     for c in res["cases"]:
         if "pieces_per_step" in c and c["particles"]:
             top = sorted(c["pieces_per_step"].items(), key=lambda kv: -kv[1])
