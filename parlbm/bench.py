@@ -396,6 +396,8 @@ def main_bench(args) -> int:
     plan.append(("dambreak3d", "float64", 2, 1, n))
     for case in ("coupled0", "coupled10", "coupled30"):  # the coupled step against the fluid alone
         plan.append((case, "float64", 1, 1, COUPLED_N))
+    if cores > 1:  # and on all cores (the links' kernel has threads, the map and the DEM not)
+        plan += [(case, "float64", 1, cores, COUPLED_N) for case in ("coupled10", "coupled30")]
     # the load balancer on the dam break of case dambreak: 1 rank x all cores, 2 ranks static and
     # balanced, and 4 ranks of one thread each (oversubscribed on a 2-core machine)
     plan.append(("balance_static", "float64", 1, cores, n))
@@ -472,9 +474,10 @@ def main_bench(args) -> int:
     by = {(c["case"], c["n"], c["ranks"], c["threads"]): c for c in res["cases"] if c["precision"] == "float64"}
     summary = {name: by[num][field] / by[den][field] for name, num, den, field in ratios if num in by and den in by}
     for frac in (10, 30):  # measured in alternating rounds, when the case ran (time_coupled)
-        c = by.get(key(f"coupled{frac}", COUPLED_N, 1, 1), {})
-        if "vs_fluid_step" in c:
-            summary[f"coupled{frac}_vs_fluid_step"] = c["vs_fluid_step"]
+        for th, suffix in ((1, ""), (cores, f"_{cores}_threads")):
+            c = by.get(key(f"coupled{frac}", COUPLED_N, 1, th), {})
+            if "vs_fluid_step" in c and (th == 1 or cores > 1):
+                summary[f"coupled{frac}_vs_fluid_step{suffix}"] = c["vs_fluid_step"]
     for c in res["cases"]:
         if "pieces_per_step" in c and c["particles"]:
             top = sorted(c["pieces_per_step"].items(), key=lambda kv: -kv[1])

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from decomposition.halo import HaloExchange
@@ -145,6 +146,7 @@ class Coupling:
         self.imp_torque = np.zeros((n, 3))
         # the same in fixed point (kernels.coupling._acc_add): rank-invariant sums
         self.acc_link = np.zeros((n, 2 * kc.NC), dtype=np.int64)
+        self.acc_t = np.zeros((1, n, 2 * kc.NC), dtype=np.int64)
         self.acc_imp = np.zeros((n, 2 * kc.NC), dtype=np.int64)
 
     def components(self, positions, orientations, shape_ids, radii):
@@ -322,9 +324,13 @@ class Coupling:
         fluid.prepare (its halo exchange writes ghost slots), and compute the links' force and
         torque in the same pass (kernels.coupling.fill_and_force). Books the links' mass. Local."""
         fl = self.fluid
+        T = numba.get_num_threads()
+        if self.acc_t.shape[0] != T or self.acc_t.shape[1] != self.np:
+            self.acc_t = np.zeros((T, self.np, 2 * kc.NC), dtype=np.int64)  # one per thread's span of links
         dm, hi, lo, phi_, plo = kc.fill_and_force(fl.F, fl.parity * Q * self.G, self.G, self.dims, *self._link_args(),
                                                   self.rho_wall, self.galilean, self.force, self.torque, self.acc_link,
-                                                  self.fs, self.flag_flat, self.rho_ref, self.fs_mass, self.fs_phi)
+                                                  self.acc_t, self.fs, self.flag_flat, self.rho_ref, self.fs_mass,
+                                                  self.fs_phi)
         kc.missing_faces(self.miss_t, self.miss_q, self.n_miss, self.surf, self.surf_r, self.pid, self.acc_link)
         self.book_links += dm
         self.book_links_fixed += (int(hi) << 26) + int(lo)

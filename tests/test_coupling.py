@@ -441,3 +441,30 @@ def test_links_grouped_by_fluid_cell_and_particle():
     assert np.all((np.diff(q) > 0) | first[1:])  # q ascending within a group
     both = [x for x in set(lx.tolist()) if len(set(p[lx == x].tolist())) > 1]
     assert both  # fluid cells between the two spheres link to both
+
+
+def test_links_same_sums_on_any_number_of_spans():
+    """fill_and_force splits the links into spans of whole fluid cells, one per thread: the
+    force and torque sums, the mass sums and the slots written have the same bits with one
+    span or five (integer sums, a fluid cell's links in one span)."""
+    fl = periodic_fluid(24)
+    cp = Coupling(fl, ShapeTable())
+    X = np.array([[8.3, 12.1, 11.7], [16.7, 12.4, 11.9], [1.2, 3.5, 20.0]])
+    n = len(X)
+    rng = np.random.default_rng(5)
+    state = (X, np.tile(ROT0, (n, 1)), 0.01 * rng.standard_normal((n, 3)), 0.002 * rng.standard_normal((n, 3)),
+             np.zeros(n, np.int64), np.array([3.5, 3.5, 4.0]))
+    start(fl, cp, state, u=(0.01, -0.005, 0.002))
+    for _ in range(3):
+        step(fl, cp, state)
+    got = []
+    for spans in (1, 5):
+        F = fl.F.copy()
+        force, torque, acc = np.zeros_like(cp.force), np.zeros_like(cp.torque), np.zeros_like(cp.acc_link)
+        acc_t = np.zeros((spans,) + acc.shape, np.int64)
+        out = kc.fill_and_force(F, fl.parity * 19 * cp.G, cp.G, cp.dims, *cp._link_args(), cp.rho_wall, cp.galilean,
+                                force, torque, acc, acc_t, cp.fs, cp.flag_flat, cp.rho_ref, cp.fs_mass, cp.fs_phi)
+        got.append((F, force, torque, acc, out))
+    (F1, f1, t1, a1, o1), (F5, f5, t5, a5, o5) = got
+    assert np.array_equal(F1, F5) and np.array_equal(a1, a5) and o1 == o5
+    assert np.array_equal(f1, f5) and np.array_equal(t1, t5) and np.abs(f1).max() > 0

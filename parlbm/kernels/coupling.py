@@ -452,47 +452,15 @@ def _group_add(acc, p, fx, fy, fz, tx, ty, tz, s12, wh, wl):
     acc[p, NC + 13] += wl
 
 
-@numba.njit(cache=True)
-def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, rho_w, galilean,
-                   force, torque, acc, fs, flag, rho_gas, fs_mass, fs_phi):
-    """fill_moving_links and link_forces in one pass over the links (one visit of each link's
-    two populations instead of two). The two cache lines of the link PREFETCH ahead are
-    asked for (kernels.prefetch).
+@numba.njit(cache=True, inline="always")
+def _fill_span(F, base, G, shape, link_x, link_q, link_t, l0, l1, cells, cell_r, pid, pv, pw, rho_w, galilean,
+               acc, fs, flag, rho_gas, fs_mass, fs_phi, out):
+    """fill_and_force on the links l0..l1 - 1 (whole fluid cells): acc (n, 2 NC) gets their
+    sums (added), out (4,) the fixed-point mass sums (hi, lo, phi_, plo)."""
 
-    acc (n, 2 NC) int64, zeroed first: per particle, in fixed point (_acc_add), the sums over
-    its links of
-      0-2   the momentum exchange dF (link_forces),
-      3-5   its torque r x dF,
-      12    (f_in + f_out) / 2,
-      13    w_q,
-    (6-11, w_q c_qb and w_q r x c_qb, come from the missing faces: missing_faces). The links
-    of one fluid cell and one particle (a group, build_links) are summed in floating point in
-    q order, and each sum is rounded to fixed point once: integer sums are exact in any
-    order and a fluid cell is on one rank, so the sums have the same bits on any
-    decomposition. The group's particle, the lever arm R of its fluid cell and the
-    particle's velocity there are read once; a link's midpoint is R - c_q / 2. Over a
-    particle's whole surface the sums 6-11 are zero (a discrete closed surface); where it
-    touches a wall or another particle they are not, and dF carries the absolute pressure
-    rho / 3 on the other faces only (Coupling.corrected). force and torque (n, 3) get the
-    sums 0-5.
-
-    With a free surface (`fs`): the links of cells that are gas now are skipped (no slot, no
-    force, no mass); dF is relative to the gas pressure rho_gas / 3 (as the walls' forces,
-    kernels.boundary.link_forces: the dry side has no links to balance the absolute pressure);
-    the mass a group moves into an interface cell, each link's weighted by the cell's fill
-    fs_phi[x] (a film against the particle, as the free surface weights an
-    interface-interface link), is added to its tracked mass fs_mass[x] now (a fluid cell's
-    mass is its populations': it gets its links' mass when it next streams).
-
-    Returns (dm, hi, lo, phi_, plo): dm the mass the next streaming moves from the particles
-    into the fluid through the links (the sum of slot value - f*_qb(x)); (hi, lo) the same
-    as a fixed-point integer hi 2^26 + lo in units of 2^-MASS_EXP, each group's sum rounded;
-    (phi_, plo) that of the links of fluid cells (pending until the next streaming)."""
     nx, ny = shape[0], shape[1]
     sy = nx
     sz = nx * ny
-    acc[:] = 0
-    dm = 0.0
     hi = np.int64(0)
     lo = np.int64(0)
     phi_ = np.int64(0)
@@ -515,11 +483,11 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         src[k] = np.uint64(base + _OPP[k] * G)
         dst[k] = np.uint64(base + k * G - (_C[k, 0] + _C[k, 1] * sy + _C[k, 2] * sz))
         w6[k] = 6.0 * _W[k] * rho_w
-    for l in range(n_links + 1):
+    for l in range(l0, l1 + 1):
         first = True
         q = np.int64(0)
-        if l < n_links:
-            if l + PREFETCH < n_links:
+        if l < l1:
+            if l + PREFETCH < l1:
                 xa = link_x[l + PREFETCH]
                 qa = np.int64(link_q[l + PREFETCH]) & QMASK
                 prefetch_read(F, src[qa] + np.uint64(xa))
@@ -532,7 +500,6 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
                 _group_add(acc, gp, sfx, sfy, sfz, stx, sty, stz, s12, wh, wl)
                 if gf == INTERFACE:
                     fs_mass[gx] += sd
-                dm += sd
                 v = np.int64(np.rint(sd * scale))
                 h = v >> 26
                 hi += h
@@ -541,7 +508,7 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
                     phi_ += h
                     plo += v - (h << 26)
                 gp = -1
-            if l == n_links:
+            if l == l1:
                 break
             x = link_x[l]
             fx_ = flag[x] if fs else FLUID
@@ -592,12 +559,85 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         s12 += 0.5 * (fin + fout)
         wh += WH[q]
         wl += WL[q]
+    out[0] = hi
+    out[1] = lo
+    out[2] = phi_
+    out[3] = plo
+
+
+@numba.njit(cache=True, parallel=True)
+def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, rho_w, galilean,
+                   force, torque, acc, acc_t, fs, flag, rho_gas, fs_mass, fs_phi):
+    """fill_moving_links and link_forces in one pass over the links (one visit of each link's
+    two populations instead of two). The two cache lines of the link PREFETCH ahead are
+    asked for (kernels.prefetch).
+
+    acc (n, 2 NC) int64, zeroed first (acc_t (T, n, 2 NC): scratch, one per span; T spans): per particle, in fixed point (_acc_add), the sums over
+    its links of
+      0-2   the momentum exchange dF (link_forces),
+      3-5   its torque r x dF,
+      12    (f_in + f_out) / 2,
+      13    w_q,
+    (6-11, w_q c_qb and w_q r x c_qb, come from the missing faces: missing_faces). The links
+    of one fluid cell and one particle (a group, build_links) are summed in floating point in
+    q order, and each sum is rounded to fixed point once: integer sums are exact in any
+    order and a fluid cell is on one rank, so the sums have the same bits on any
+    decomposition. The group's particle, the lever arm R of its fluid cell and the
+    particle's velocity there are read once; a link's midpoint is R - c_q / 2. Over a
+    particle's whole surface the sums 6-11 are zero (a discrete closed surface); where it
+    touches a wall or another particle they are not, and dF carries the absolute pressure
+    rho / 3 on the other faces only (Coupling.corrected). force and torque (n, 3) get the
+    sums 0-5.
+
+    With a free surface (`fs`): the links of cells that are gas now are skipped (no slot, no
+    force, no mass); dF is relative to the gas pressure rho_gas / 3 (as the walls' forces,
+    kernels.boundary.link_forces: the dry side has no links to balance the absolute pressure);
+    the mass a group moves into an interface cell, each link's weighted by the cell's fill
+    fs_phi[x] (a film against the particle, as the free surface weights an
+    interface-interface link), is added to its tracked mass fs_mass[x] now (a fluid cell's
+    mass is its populations': it gets its links' mass when it next streams).
+
+    Returns (dm, hi, lo, phi_, plo): (hi, lo) the mass the next streaming moves from the
+    particles into the fluid through the links (the sum of slot value - f*_qb(x)) as a
+    fixed-point integer hi 2^26 + lo in units of 2^-MASS_EXP, each group's sum rounded; dm
+    the same as a float; (phi_, plo) that of the links of fluid cells (pending until the
+    next streaming). Integer sums: the same on any number of threads."""
+    T = acc_t.shape[0]
+    bounds = np.empty(T + 1, np.int64)  # spans of whole fluid cells
+    bounds[0] = 0
+    bounds[T] = n_links
+    for c in range(1, T):
+        l = max(c * n_links // T, bounds[c - 1])
+        while l < n_links and (link_q[l] < FIRST or (l > 0 and link_x[l] == link_x[l - 1])):
+            l += 1
+        bounds[c] = l
+    out = np.zeros((T, 4), np.int64)
+    for c in numba.prange(T):
+        acc_t[c] = 0
+        if bounds[c + 1] > bounds[c]:
+            _fill_span(F, base, G, shape, link_x, link_q, link_t, bounds[c], bounds[c + 1], cells, cell_r, pid, pv,
+                       pw, rho_w, galilean, acc_t[c], fs, flag, rho_gas, fs_mass, fs_phi, out[c])
+    acc[:] = 0
+    for c in range(T):
+        for p in range(acc.shape[0]):
+            for k in range(2 * NC):
+                acc[p, k] += acc_t[c, p, k]
+    hi = np.int64(0)
+    lo = np.int64(0)
+    phi_ = np.int64(0)
+    plo = np.int64(0)
+    for c in range(T):
+        hi += out[c, 0]
+        lo += out[c, 1]
+        phi_ += out[c, 2]
+        plo += out[c, 3]
     hs = 2.0 ** (26 - FORCE_EXP)
     ls = 2.0 ** -FORCE_EXP
     for p in range(force.shape[0]):
         for k in range(3):
             force[p, k] = acc[p, k] * hs + acc[p, NC + k] * ls
             torque[p, k] = acc[p, 3 + k] * hs + acc[p, NC + 3 + k] * ls
+    dm = hi * 2.0 ** (26 - MASS_EXP) + lo * 2.0 ** -MASS_EXP
     return dm, hi, lo, phi_, plo
 
 
