@@ -177,8 +177,8 @@ def time_balance(case: str, n: int, comm) -> dict:
     """The dam break of case `dambreak` (jobs/scenes/dam_break.toml at dx = 0.5 m / (4 n), 8
     cells thick: 512 x 8 x 164 cells at n = 128), the whole run after its first step, in
     which the surge crosses the tank and hits its far wall: `balance_static` on equal slabs,
-    `balance_on` with the load balancer (parallel.balance = BALANCE). Wall seconds, and the time-averaged imbalance: the
-    largest rank's work over the mean (the time in exchanges left out, as in series.csv's
+    `balance_on` with the load balancer (parallel.balance = BALANCE). Wall seconds, and the
+    time-averaged imbalance: the largest rank's work over the mean (the time in exchanges left out, as in series.csv's
     `imbalance`) summed over the run, and the balancer's own average over its checks (the
     first steps after each re-split, which load or compile kernels, left out of both).
     Collective."""

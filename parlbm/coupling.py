@@ -146,7 +146,7 @@ class Coupling:
         self.imp_torque = np.zeros((n, 3))
         # the same in fixed point (kernels.coupling._acc_add): rank-invariant sums
         self.acc_link = np.zeros((n, 2 * kc.NC), dtype=np.int64)
-        self.acc_t = np.zeros((1, n, 2 * kc.NC), dtype=np.int64)
+        self.acc_t = np.zeros((numba.get_num_threads(), n, 2 * kc.NC), dtype=np.int64)  # one per span of links
         self.acc_imp = np.zeros((n, 2 * kc.NC), dtype=np.int64)
 
     def components(self, positions, orientations, shape_ids, radii):
@@ -305,7 +305,7 @@ class Coupling:
 
     def _build_links(self):
         args = (self.surf, self.surf_ijk, self.n_surf, self.flag_flat, self.pid, self.dims)
-        while True:  # twice at most after a growth: the fluid cells bound the links
+        while True:  # a call that ran out of room may count short: again until everything fits
             m, nm, nxc = kc.build_links(*args, self.link_x, self.link_q, self.link_t, self.miss_t, self.miss_q,
                                         self.fs, self.tcell, self.link_cells)
             if m <= self.link_x.shape[0] and nm <= self.miss_t.shape[0] and nxc <= self.link_cells.shape[0]:
@@ -325,8 +325,8 @@ class Coupling:
         torque in the same pass (kernels.coupling.fill_and_force). Books the links' mass. Local."""
         fl = self.fluid
         T = numba.get_num_threads()
-        if self.acc_t.shape[0] != T or self.acc_t.shape[1] != self.np:
-            self.acc_t = np.zeros((T, self.np, 2 * kc.NC), dtype=np.int64)  # one per thread's span of links
+        if self.acc_t.shape[0] != T:
+            self.acc_t = np.zeros((T, self.np, 2 * kc.NC), dtype=np.int64)  # the thread count changed
         dm, hi, lo, phi_, plo = kc.fill_and_force(fl.F, fl.parity * Q * self.G, self.G, self.dims, *self._link_args(),
                                                   self.rho_wall, self.galilean, self.force, self.torque, self.acc_link,
                                                   self.acc_t, self.fs, self.flag_flat, self.rho_ref, self.fs_mass,

@@ -175,9 +175,10 @@ def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link
     (pid): a wall, an obstacle or another particle the particle touches (see missing_faces).
 
     tcell (G, int32, -1 where unset): scratch, left with tcell[cells[t]] = t and -1 at the
-    fluid cells of links (during the build -2 - the mask of their links' directions). xbuf (int64): scratch for the fluid cells. Writes the arrays up to
-    their capacities; returns the numbers of links, of missing faces and of fluid cells (more
-    than a capacity: grow the arrays and call again)."""
+    fluid cells of links (during the build: -2 - the mask of their links' directions). xbuf
+    (int64): scratch for the fluid cells. Writes the arrays up to their capacities; returns
+    the numbers of links, of missing faces and of fluid cells (more than a capacity: grow the
+    arrays and call again)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     cap = link_x.shape[0]
     mcap = miss_t.shape[0]
@@ -457,7 +458,6 @@ def _fill_span(F, base, G, shape, link_x, link_q, link_t, l0, l1, cells, cell_r,
                acc, fs, flag, rho_gas, fs_mass, fs_phi, out):
     """fill_and_force on the links l0..l1 - 1 (whole fluid cells): acc (n, 2 NC) gets their
     sums (added), out (4,) the fixed-point mass sums (hi, lo, phi_, plo)."""
-
     nx, ny = shape[0], shape[1]
     sy = nx
     sz = nx * ny
@@ -475,7 +475,7 @@ def _fill_span(F, base, G, shape, link_x, link_q, link_t, l0, l1, cells, cell_r,
     wl = np.int64(0)
     Rx = Ry = Rz = Ux = Uy = Uz = wx = wy = wz = 0.0
     # per direction: where a link's two populations are (relative to its fluid cell), as
-    # unsigned offsets (no negative-index checks), the wall term and the half vector c_q / 2
+    # unsigned offsets (no negative-index checks), and the wall term
     src = np.empty(19, np.uint64)
     dst = np.empty(19, np.uint64)
     w6 = np.empty(19)
@@ -541,10 +541,10 @@ def _fill_span(F, base, G, shape, link_x, link_q, link_t, l0, l1, cells, cell_r,
         uy = Uy - (wz * hx - wx * hz)
         uz = Uz - (wx * hy - wy * hx)
         cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
-        ux_ = np.uint64(gx)
-        fin = F[src[q] + ux_]
+        xu = np.uint64(gx)
+        fin = F[src[q] + xu]
         fout = fin + w6[q] * cu
-        F[dst[q] + ux_] = fout
+        F[dst[q] + xu] = fout
         d = fout - fin  # exact (Sterbenz): the mass this link moves
         if gf == INTERFACE:
             d = d * fs_phi[gx]
