@@ -162,19 +162,21 @@ def _nnls(A, b, iters=None):
     return x
 
 
-def new_cuts(costs_per_plane, ranks_along_axis, min_width=1):
+def new_cuts(costs_per_plane, ranks_along_axis, min_width=1, max_width=None):
     """Cut positions (0, c_1, ..., n) of the planes along one axis into `ranks_along_axis`
-    contiguous blocks, each at least `min_width` planes, with the smallest largest block cost
-    (found by bisection on that cost with a greedy fill from the low end; the cost of a block
-    is the sum of its planes'). Ties keep the blocks as equal in width as the costs allow.
-    Raises ValueError when the planes cannot give every block `min_width`. Local."""
+    contiguous blocks, each at least `min_width` and at most `max_width` planes (None: no
+    bound), with the smallest largest block cost (found by bisection on that cost with a
+    greedy fill from the low end; the cost of a block is the sum of its planes'). Ties keep
+    the blocks as equal in width as the costs allow. Raises ValueError when the planes cannot
+    give every block a width within the bounds. Local."""
     c = np.maximum(np.asarray(costs_per_plane, float).reshape(-1), 0.0)
     n, p, mw = len(c), int(ranks_along_axis), max(1, int(min_width))
-    if p < 1 or n < p * mw:
-        raise ValueError(f"cannot split {n} planes into {p} blocks of at least {mw}")
+    xw = n if max_width is None else int(max_width)
+    if p < 1 or n < p * mw or n > p * xw or xw < mw:
+        raise ValueError(f"cannot split {n} planes into {p} blocks of {mw} to {xw} planes")
     if p == 1:
         return (0, n)
-    if not c.sum() > 0:  # nothing to weigh: the equal split
+    if not c.sum() > 0:  # nothing to weigh: the equal split (within the bounds: n <= p xw)
         return tuple(int(v) for v in np.linspace(0, n, p + 1).round())
     # a tiny cost per plane, so that zero-cost stretches are shared evenly, not all given away
     c = c + 1e-9 * c.sum() / n
@@ -183,9 +185,10 @@ def new_cuts(costs_per_plane, ranks_along_axis, min_width=1):
     def fill(bound):
         cuts, s = [0], 0
         for k in range(p - 1):
-            room = n - (p - 1 - k) * mw
+            room = min(n - (p - 1 - k) * mw, s + xw)  # the last cut this block may end at
+            least = max(s + mw, n - (p - 1 - k) * xw)  # the first
             e = int(np.searchsorted(P, P[s] + bound * (1 + 1e-12), side="right")) - 1
-            e = min(max(e, s + mw), room)
+            e = min(max(e, least), room)
             if P[e] - P[s] > bound * (1 + 1e-12):
                 return None
             cuts.append(e)

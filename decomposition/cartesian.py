@@ -101,11 +101,22 @@ class ProcessGrid:
     extents: block ``c`` of an axis holds cells ``[cuts[c], cuts[c + 1])``. Default: the
     equal split of :func:`split_extent`; a load balancer passes its own (a rectilinear split).
     Construction is local (no communication); every rank must be given the same cuts.
+    ``z_capacity``: the z planes (interior) that the population array of every block is
+    allocated for (Subdomain.copy_cells), at least the widest block's; None: each block's own.
+    A load balancer that moves z cuts within it keeps the kernels' layout (kernels.codegen).
     """
 
-    def __init__(self, comm, global_shape, periodic, dims="auto", cuts=None):
+    def __init__(self, comm, global_shape, periodic, dims="auto", cuts=None, z_capacity=None):
         size, rank = (1, 0) if comm is None else (comm.Get_size(), comm.Get_rank())
         self._setup(comm, size, rank, global_shape, periodic, dims, cuts)
+        self._set_capacity(z_capacity)
+
+    def _set_capacity(self, z_capacity):
+        widest = max(self.block_widths(2))
+        if z_capacity is not None and not widest <= int(z_capacity) <= self.global_shape[2]:
+            raise ValueError(f"z capacity {z_capacity} must lie between the widest block ({widest} planes) "
+                             f"and the lattice's {self.global_shape[2]}")
+        self.z_capacity = None if z_capacity is None else int(z_capacity)
 
     @classmethod
     def geometry(cls, size, rank, global_shape, periodic, dims="auto", cuts=None):
@@ -116,6 +127,7 @@ class ProcessGrid:
         """
         self = cls.__new__(cls)
         self._setup(None, int(size), int(rank), global_shape, periodic, dims, cuts)
+        self._set_capacity(None)
         return self
 
     def _setup(self, comm, size, rank, global_shape, periodic, dims, cuts=None):
@@ -223,8 +235,9 @@ class Subdomain:
     """This rank's block of a :class:`ProcessGrid`, with one ghost layer on every side.
 
     Attributes: ``grid``, ``start``/``stop``/``shape`` (int arrays (3,), interior, global
-    indices), ``ghost`` (= 1), ``ghosted_shape`` (tuple, ``shape + 2``). Local index ``l`` of a
-    ghosted array is global index ``start - 1 + l``. All calls are local.
+    indices), ``ghost`` (= 1), ``ghosted_shape`` (tuple, ``shape + 2``), ``copy_cells`` (the
+    cells a population copy is allocated for: the ghosted block with the grid's z capacity).
+    Local index ``l`` of a ghosted array is global index ``start - 1 + l``. All calls are local.
     """
 
     ghost = 1
@@ -236,6 +249,9 @@ class Subdomain:
         self.stop = np.array([e[1] for e in ext], dtype=np.int64)
         self.shape = self.stop - self.start
         self.ghosted_shape = tuple(int(n) + 2 * self.ghost for n in self.shape)
+        zcap = getattr(grid, "z_capacity", None)
+        nz = self.ghosted_shape[2] if zcap is None else zcap + 2 * self.ghost
+        self.copy_cells = self.ghosted_shape[0] * self.ghosted_shape[1] * nz
 
     def __repr__(self):
         return f"Subdomain(start={self.start.tolist()}, shape={self.shape.tolist()}, rank={self.grid.rank})"

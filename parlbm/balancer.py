@@ -50,6 +50,31 @@ HORIZON = 20         # checks over which a re-split must pay for itself (at most
 COMPILE_SECONDS = 4.0
 
 
+def grid_for(scene, nranks, shape, cuts=None):
+    """(process grid, z capacity) of a run on `nranks` ranks (ProcessGrid's `dims` and
+    `z_capacity`). Without balancing: the scene's grid, no capacity. With it, the "auto" grid
+    is slabs along z when z has at least 2 MIN_FLUID_WIDTH planes per rank (else the longest
+    axis, ProcessGrid's rule), and the blocks of a grid with more than one rank along z get
+    populations allocated for `parallel.balance.capacity` times the equal split's z planes
+    (at most the lattice's, at least the widest of `cuts`): z is the slowest axis of the cell
+    numbering, so moving its cuts within that capacity keeps the stream-collide kernels'
+    layout (kernels.codegen.layout) and compiles nothing. Local."""
+    from decomposition.cartesian import auto_dims
+
+    b, dims = scene.parallel.balance, scene.parallel.grid
+    if b is None or nranks < 2:
+        return dims, None
+    if dims == "auto":
+        dims = (1, 1, nranks) if shape[2] >= 2 * MIN_FLUID_WIDTH * nranks else auto_dims(nranks, shape)
+    pz = int(dims[2])
+    if pz < 2:
+        return tuple(dims), None
+    cap = min(int(shape[2]), math.ceil(b.capacity * shape[2] / pz - 1e-9))
+    if cuts is not None:
+        cap = max(cap, max(int(hi) - int(lo) for lo, hi in zip(cuts[2], cuts[2][1:])))
+    return tuple(dims), cap
+
+
 class Balancer:
     """Watches `run` and re-splits it in place (Run.resplit).
 
@@ -127,7 +152,10 @@ class Balancer:
         return self.model.costs(B.global_plane_counts(run.comm, local))
 
     def _widths(self, cuts):
-        return {(a, b - c) for a, cut in enumerate(cuts) for c, b in zip(cut, cut[1:])}
+        """The block widths that set the kernels' layout (kernels.codegen.layout): along x and
+        y, and along z without a z capacity (ProcessGrid.z_capacity)."""
+        axes = (0, 1) if self.run.grid.z_capacity is not None else (0, 1, 2)
+        return {(a, b - c) for a, cut in enumerate(cuts) if a in axes for c, b in zip(cut, cut[1:])}
 
     def worth(self, step, new, step_seconds, pred_old, pred_new):
         """(predicted seconds saved, predicted seconds spent) by re-splitting to `new` now.
@@ -229,7 +257,8 @@ class Balancer:
             costs = self.plane_costs(a)
             if usable:
                 costs = self._corrected(costs, a, S / steps)
-            cut = B.new_cuts(costs, p, min(self.min_width(), run.grid.global_shape[a] // p))
+            zcap = run.grid.z_capacity if a == 2 else None
+            cut = B.new_cuts(costs, p, min(self.min_width(), run.grid.global_shape[a] // p), zcap)
             new[a] = cut
             over = self.model.overhead * (run.grid.size // p)  # per slab: its blocks' fixed time
             pred_old = max(pred_old, B.imbalance(B.block_costs(costs, old[a]) + over))

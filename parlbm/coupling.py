@@ -71,6 +71,7 @@ class Coupling:
         sub = fluid.sub
         self.dims = np.array(fluid.shape, dtype=np.int64)
         self.G = int(fluid.G)
+        self.GS = int(fluid.GS)  # F's copy stride (codegen.layout)
         self.lo = (np.asarray(sub.start, dtype=np.float64) - 1.0)
         grid = sub.grid
         self.period = np.array([float(n) if p else 0.0 for n, p in zip(grid.global_shape, grid.periodic)])
@@ -257,28 +258,28 @@ class Coupling:
         self.n_cells, self.n_cov, self.n_unc = n_new, n_cov, n_unc
         if n_unc and prev_ids is not None and self.ids is not None and not np.array_equal(prev_ids, self.ids):
             self._unc_p[:n_unc] = self._renumber(prev_ids, self.ids)[self._unc_p[:n_unc]]
-        base = fl.parity * Q * self.G
+        base = fl.parity * Q * self.GS
         # covered cells: mass to the book, momentum to the particles
         self.imp_force[:] = 0.0
         self.imp_torque[:] = 0.0
         self.acc_imp[:] = 0
         self.cov_mass = self._grow(self.cov_mass, n_cov)
-        kc.covered_transfer(fl.F, base, self.G, self.dims, self.lo, self.period, self._cov, self._cov_p, n_cov,
+        kc.covered_transfer(fl.F, base, self.GS, self.dims, self.lo, self.period, self._cov, self._cov_p, n_cov,
                             self.px, self.cov_mass, self.imp_force, self.imp_torque, self.acc_imp, self.fs, self._cov_f,
                             self.fs_mass, self.fs_phi)
         if self.fs:
             kc.classify_uncovered(self.dims, self._unc, n_unc, self.flag_flat, self.stamp, self.epoch, self.fs_phi)
         # uncovered cells: neighbour densities, their ghosts, refill
-        kc.neighbour_density(fl.F, base, self.G, self.dims, self._unc, n_unc, self.flag_flat, self.stamp,
+        kc.neighbour_density(fl.F, base, self.GS, self.dims, self._unc, n_unc, self.flag_flat, self.stamp,
                              self.epoch, self.rho_flat)
         self.halo_rho.exchange()
         self.unc_mass = self._grow(self.unc_mass, n_unc)
-        kc.refill(fl.F, base, self.G, self.dims, self.lo, self.period, self._unc, self._unc_p, n_unc,
+        kc.refill(fl.F, base, self.GS, self.dims, self.lo, self.period, self._unc, self._unc_p, n_unc,
                   self.flag_flat, self.stamp, self.epoch, self.rho_flat, self.px, self.pv, self.pw,
                   self.refill_mode, self.unc_mass, self.imp_force, self.imp_torque, self.acc_imp, self.fs,
                   self.fs_mass, self.fs_phi)
         if fl.wrap.any():  # the kernels write the other cells' periodic images (Fluid.kernel_wrap)
-            kc.wrap_images(fl.F, base, self.G, self.dims, fl.wrap, self._unc, n_unc)
+            kc.wrap_images(fl.F, base, self.GS, self.dims, fl.wrap, self._unc, n_unc)
         self.book_covered += float(np.sum(self.cov_mass[:n_cov]))
         self.book_uncovered += float(np.sum(self.unc_mass[:n_unc]))
         scale = 2.0 ** kc.MASS_EXP  # each cell's mass rounded: a sum over ranks in any order is exact
@@ -327,7 +328,7 @@ class Coupling:
         T = numba.get_num_threads()
         if self.acc_t.shape[0] != T:
             self.acc_t = np.zeros((T, self.np, 2 * kc.NC), dtype=np.int64)  # the thread count changed
-        dm, hi, lo, phi_, plo = kc.fill_and_force(fl.F, fl.parity * Q * self.G, self.G, self.dims, *self._link_args(),
+        dm, hi, lo, phi_, plo = kc.fill_and_force(fl.F, fl.parity * Q * self.GS, self.GS, self.dims, *self._link_args(),
                                                   self.rho_wall, self.galilean, self.force, self.torque, self.acc_link,
                                                   self.acc_t, self.fs, self.flag_flat, self.rho_ref, self.fs_mass,
                                                   self.fs_phi)
@@ -385,7 +386,7 @@ class Coupling:
         after the fluid changed the slots' sources. Local."""
         fl = self.fluid
         f, t = np.zeros_like(self.force), np.zeros_like(self.torque)
-        kc.link_forces(fl.F, fl.parity * Q * self.G, self.G, self.dims, *self._link_args(), self.galilean, f, t)
+        kc.link_forces(fl.F, fl.parity * Q * self.GS, self.GS, self.dims, *self._link_args(), self.galilean, f, t)
         return f, t
 
     # -- lubrication ---------------------------------------------------------------------

@@ -13,6 +13,7 @@ import numpy as np
 from decomposition.halo import HaloExchange
 from parlbm import boundaries
 from parlbm.kernels import boundary as kb
+from parlbm.kernels import codegen
 from parlbm.kernels.codegen import stream_collide_kernels, wants_prefetch
 from parlbm.lattice import C, Q
 
@@ -28,17 +29,18 @@ def relaxation_rates(tau: float, collision: str, magic: float = TRT_MAGIC) -> tu
     return omp, 1.0 / tau_m
 
 
-NO_WRAP = np.zeros(3, dtype=np.int64)
-"""The kernels' `wrap` argument that writes no periodic images (codegen.wrap_lines)."""
+NO_WRAP = np.zeros(4, dtype=np.int64)
+"""The kernels' `wrap` argument that writes no periodic images (codegen.wrap_lines: the axes
+with images, then the block's ghosted z planes)."""
 
 
 class ConstantTau:
     """One relaxation time for the whole fluid (no rheology / LES phase): the plain generated
     stream-collide kernels (kernels.codegen) and no per-cell array."""
 
-    def __init__(self, shape, tau, omp, omm, prefetch):
+    def __init__(self, lay, tau, omp, omm, prefetch):
         self.tau, self.omp, self.omm = tau, omp, omm
-        self.kernels = stream_collide_kernels(shape, prefetch)
+        self.kernels = stream_collide_kernels(lay, prefetch)
         self.tau_field = np.full(1, tau)  # a placeholder the free-surface kernels accept
         self.params = np.zeros(1)
         self.clipped = np.zeros(1, dtype=np.int64)
@@ -66,7 +68,12 @@ class Fluid:
         LES phase, parlbm.rheology.LocalTau) or None (one tau, ConstantTau)."""
         self.sub = sub
         self.shape = tuple(sub.ghosted_shape)
-        self.G = int(np.prod(self.shape))
+        self.G = int(np.prod(self.shape))  # cells of the ghosted block
+        # the copy stride of F (codegen.layout): the cells of a block with the grid's capacity
+        # of z planes (Subdomain.copy_cells), the same for any z cuts, so that the kernels
+        # are the same too (parlbm.balancer)
+        self.layout = codegen.layout(self.shape, sub.copy_cells)
+        self.GS = self.layout[2]
         self.dtype = np.dtype(dtype)
         self.flag = flag
         self.bid = bid
@@ -74,7 +81,7 @@ class Fluid:
         self.omp, self.omm = relaxation_rates(tau, collision, magic)
         self.tau = tau
         self.g = tuple(float(v) for v in gravity)
-        self.F = np.zeros(2 * Q * self.G, dtype=self.dtype)
+        self.F = np.zeros(2 * Q * self.GS, dtype=self.dtype)
         # lattice mass that came in through open faces (this rank), an exact integer in units
         # of 2^-kernels.boundary.INFLOW_EXP (Links.inflow): rank-invariant sums
         self.boundary_inflow = 0
@@ -83,11 +90,11 @@ class Fluid:
         self.rheology = rheology  # parlbm.rheology.Rheology or None (constant tau)
         prefetch = wants_prefetch(self.F.nbytes * sub.grid.size)
         if rheology is None:
-            self.relax = ConstantTau(self.shape, tau, self.omp, self.omm, prefetch)
+            self.relax = ConstantTau(self.layout, tau, self.omp, self.omm, prefetch)
         else:
             from parlbm.rheology import LocalTau
 
-            self.relax = LocalTau(self.shape, rheology, prefetch)
+            self.relax = LocalTau(self.shape, self.layout, rheology, prefetch)
         self.kernels = self.relax.kernels
         self.halos = [HaloExchange(sub, self.copy(p), stencil=C) for p in (0, 1)]
         self.wrap = NO_WRAP  # the axes whose periodic images the kernels write (kernel_wrap)
@@ -130,7 +137,7 @@ class Fluid:
     def copy(self, p):
         """View of population copy p as [q, i, j, k] (ghosted; cells stored x fastest)."""
         nx, ny, nz = self.shape
-        flat = self.F[p * Q * self.G : (p + 1) * Q * self.G]
+        flat = self.F[p * Q * self.GS : (p + 1) * Q * self.GS].reshape((Q, self.GS))[:, :self.G]
         return flat.reshape((Q, nz, ny, nx)).transpose(0, 3, 2, 1)
 
     def initialise(self, rho=1.0, u=(0.0, 0.0, 0.0)):
@@ -155,7 +162,8 @@ class Fluid:
         surface. Cells outside the runs get no images. prepare() still copies them all.
         Local."""
         grid = self.sub.grid
-        self.wrap = np.array([int(grid.periodic[a] and grid.dims[a] == 1) for a in range(3)], dtype=np.int64)
+        self.wrap = np.array([int(grid.periodic[a] and grid.dims[a] == 1) for a in range(3)] + [self.shape[2]],
+                             dtype=np.int64)
 
     def start(self):
         """Start the population halo exchange of the current copy (finish(): wait for it);
@@ -170,8 +178,8 @@ class Fluid:
         overwrite ghost slots). Sets `pending_inflow`: the mass the next streaming brings in
         through open faces. Local."""
         p = self.parity
-        self.links.fill(self.F, p * Q * self.G, self.G, self.flag)
-        self.pending_inflow = self.links.inflow(self.F, p * Q * self.G, self.G, self.flag)
+        self.links.fill(self.F, p * Q * self.GS, self.GS, self.flag)
+        self.pending_inflow = self.links.inflow(self.F, p * Q * self.GS, self.GS, self.flag)
 
     def collide_runs(self):
         """Stream-collide the fluid runs from the current copy into the other. Local.
@@ -206,19 +214,19 @@ class Fluid:
 
     def obstacle_forces(self):
         """Momentum-exchange force on each boundary id (lattice units), this rank's part. Local."""
-        self.links.forces(self.F, self.parity * Q * self.G, self.G, self.flag, self.forces)
+        self.links.forces(self.F, self.parity * Q * self.GS, self.GS, self.flag, self.forces)
         return self.forces
 
     def obstacle_forces_global(self, comm):
         """Momentum-exchange force on each obstacle (lattice units), (n obstacles, 3), over all
         ranks: the same bits on any decomposition (Links.obstacle_forces_global). Collective."""
-        return self.links.obstacle_forces_global(comm, self.F, self.parity * Q * self.G, self.G, self.flag)
+        return self.links.obstacle_forces_global(comm, self.F, self.parity * Q * self.GS, self.GS, self.flag)
 
     def moments(self):
         """(rho, u) of the interior cells, pre-collision (lattice units). Local."""
         lx, ly, lz = (int(s) for s in self.sub.shape)
         rho = np.empty((lx, ly, lz))
         u = np.empty((lx, ly, lz, 3))
-        kb.pull_moments(self.F, self.parity * Q * self.G, np.array(self.shape), *self.g, self.flag,
+        kb.pull_moments(self.F, self.parity * Q * self.GS, np.array(self.shape), *self.g, self.flag,
                         boundaries.FLUID, rho, u)
         return rho, u

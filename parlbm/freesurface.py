@@ -53,10 +53,12 @@ class FreeSurface:
         self.h_tau = (HaloExchange(sub, fl.tau_field.reshape(shape, order="F"), tag_offset=700)
                       if fl.rheology is not None else None)
         G = fl.G
-        # Moments of the outer interior layer, for new interface cells next to the ghost layer.
-        self.mom = np.zeros(4 * G)
+        # Moments of the outer interior layer, for new interface cells next to the ghost layer:
+        # mom[c * GS + x], at F's copy stride GS (the kernels index both with it)
+        self.mom = np.zeros(4 * fl.GS)
         nx, ny, nz = shape
-        self.h_mom = HaloExchange(sub, self.mom.reshape((4, nz, ny, nx)).transpose(0, 3, 2, 1), tag_offset=600)
+        self.h_mom = HaloExchange(sub, self.mom.reshape((4, fl.GS))[:, :G].reshape((4, nz, ny, nx)).transpose(0, 3, 2, 1),
+                                  tag_offset=600)
         # Sides whose ghost layer is exchanged: there the outer layer's moments are needed.
         self.mom_sides = np.array([sub.grid.neighbour(tuple((1 if h else -1) if b == a else 0 for b in range(3)))
                                    != MPI.PROC_NULL for a in range(3) for h in (0, 1)])
@@ -136,14 +138,14 @@ class FreeSurface:
         """Before the fluid's stream-collide (which pulls the gas slots it writes): mass exchange
         and gas reconstruction of the interface cells in the fluid runs. Local."""
         fl, f = self.fl, self.flat
-        kf.interface_exchange(fl.F, fl.parity * Q * fl.G, fl.G, *self.strides, self.joined, f["flag"], f["mass"],
+        kf.interface_exchange(fl.F, fl.parity * Q * fl.GS, fl.GS, *self.strides, self.joined, f["flag"], f["mass"],
                               f["phi"], self.wall_dm, RHO_GAS, *fl.g, self.rho_in)
 
     def collide_interface(self):
         """After the fluid's stream-collide (with a rheology the interface cells take the fluid's
         tau of this step): exchange, stream and collide the other interface cells. Local."""
         fl, f = self.fl, self.flat
-        G, p = fl.G, fl.parity
+        G, p = fl.GS, fl.parity
         rh = fl.rheology
         if self.iclipped.shape[0] < len(self.lone):
             self.iclipped = np.zeros(2 * len(self.lone), dtype=np.int64)
@@ -160,7 +162,7 @@ class FreeSurface:
         the flags (and those moments) travel (mark_exchanges)."""
         fl, f = self.fl, self.flat
         if self.needs_mom:
-            kf.shell_moments(fl.F, fl.parity * Q * fl.G, fl.G, self.shape_arr, self.mom_sides, self.mom)
+            kf.shell_moments(fl.F, fl.parity * Q * fl.GS, fl.GS, self.shape_arr, self.mom_sides, self.mom)
         self.nconv = kf.mark(self.rho_in, self.shape_arr, self.icells, f["flag"], f["mass"], f["phi"], EPS, LONELY,
                              self.mark_new, self.conv_buf)
 
@@ -181,15 +183,15 @@ class FreeSurface:
         """Populations of new interface cells, and the excess mass shares of converted cells.
         Local; then the shares travel."""
         fl, f = self.fl, self.flat
-        base = fl.parity * Q * fl.G
-        kf.init_new_interface(fl.F, base, fl.G, self.shape_arr, self.band, f["flag"], self.mom)
-        kf.excess_shares(fl.F, base, fl.G, self.shape_arr, self.band, f["flag"], f["mass"], f["share"])
+        base = fl.parity * Q * fl.GS
+        kf.init_new_interface(fl.F, base, fl.GS, self.shape_arr, self.band, f["flag"], self.mom)
+        kf.excess_shares(fl.F, base, fl.GS, self.shape_arr, self.band, f["flag"], f["mass"], f["share"])
 
     def gather_shares(self):
         """Receivers gather the shares; the conversions are final. Local; then flags, mass and
         fill travel."""
         fl, f = self.fl, self.flat
-        kf.gather_and_finalise(fl.F, fl.parity * Q * fl.G, fl.G, self.shape_arr, self.band, f["flag"], f["mass"],
+        kf.gather_and_finalise(fl.F, fl.parity * Q * fl.GS, fl.GS, self.shape_arr, self.band, f["flag"], f["mass"],
                                f["share"], f["tmp"], f["phi"])
 
     # -- diagnostics -----------------------------------------------------------------------------

@@ -320,7 +320,7 @@ class FluidPhase(Phase):
         fl = self.fluid
         mass = self.surface.fs.flat["mass"] if self.surface is not None else np.zeros(1)
         out = np.zeros(tuple(int(v) for v in self.run.sub.shape))
-        cell_liquid_mass(fl.F, fl.parity * 19 * fl.G, fl.G, np.array(fl.shape), fl.flag.ravel(order="K"), mass, out)
+        cell_liquid_mass(fl.F, fl.parity * 19 * fl.GS, fl.GS, np.array(fl.shape), fl.flag.ravel(order="K"), mass, out)
         return exact_sum(self.run.comm, out)
 
     def clipped_fraction(self):
@@ -337,7 +337,7 @@ class FluidPhase(Phase):
         fl, p = self.fluid, self.run.units
         tau = fl.tau_field if fl.rheology is not None else np.full(fl.G, fl.tau)
         out = np.zeros(tuple(int(s) for s in self.run.sub.shape))
-        shear_rate(fl.F, fl.parity * 19 * fl.G, np.array(fl.shape), *fl.g, fl.flag, boundaries.FLUID, tau, out)
+        shear_rate(fl.F, fl.parity * 19 * fl.GS, np.array(fl.shape), *fl.g, fl.flag, boundaries.FLUID, tau, out)
         return out / p.dt
 
     def series(self, interval):
@@ -398,7 +398,7 @@ class FluidPhase(Phase):
         fl, comm = self.fluid, self.run.comm
         forces = fl.obstacle_forces_global(comm)
         if self.run.sim.step > 0:
-            last = fl.links.obstacle_forces_global(comm, fl.F, (1 - fl.parity) * 19 * fl.G, fl.G, fl.flag)
+            last = fl.links.obstacle_forces_global(comm, fl.F, (1 - fl.parity) * 19 * fl.GS, fl.GS, fl.flag)
             forces = 0.5 * (forces + last)
         return np.array([self.run.units.force_si(f) for f in forces]).reshape(-1, 3)
 

@@ -287,7 +287,7 @@ def shear_rate(F, base, shape, gx, gy, gz, flag, fluid, tau, out):
     tau that relaxed them (`tau`: float64 over the ghosted block, flat x-fastest; for a
     Newtonian fluid pass np.full(G, tau)). out: (lx, ly, lz); non-fluid cells get 0."""
     nx, ny, nz = shape[0], shape[1], shape[2]
-    G = nx * ny * nz
+    G = F.shape[0] // 38  # the copy stride (codegen.layout)
     for k in numba.prange(1, nz - 1):
         f = np.empty(Q)
         for j in range(1, ny - 1):
@@ -437,11 +437,12 @@ class LocalTau:
     (kernels.codegen_rheology). The fluid calls it where a constant tau would be used
     (parlbm.fluid.ConstantTau has the same methods)."""
 
-    def __init__(self, shape, rheology: Rheology, prefetch: bool):
+    def __init__(self, shape, lay, rheology: Rheology, prefetch: bool):
+        """`shape`: the ghosted block; `lay`: its kernel layout (codegen.layout)."""
         from parlbm.kernels.codegen_rheology import rheology_kernels
 
         self.rheology = rheology
-        self.kernels = rheology_kernels(shape, rheology, prefetch)
+        self.kernels = rheology_kernels(lay, rheology, prefetch)
         self.shape = tuple(int(s) for s in shape)
         self.tau_field = rheology.allocate_tau(int(np.prod(self.shape)))  # stateful: Newton start
         self.params = rheology.params()

@@ -57,7 +57,10 @@ class Run:
             for v in self.verdicts:
                 if v.level == "warn":
                     print(f"warning: {v.message}", file=sys.stderr, flush=True)
-        self.grid = ProcessGrid(comm, p.shape, scene.domain.periodic, scene.parallel.grid, cuts)
+        from parlbm.balancer import grid_for
+
+        dims, zcap = grid_for(scene, comm.Get_size(), p.shape, cuts)
+        self.grid = ProcessGrid(comm, p.shape, scene.domain.periodic, dims, cuts, z_capacity=zcap)
         self.sub = Subdomain(self.grid)
         self.sim = None
         self._build_phases()
@@ -147,7 +150,7 @@ class Run:
         comm.Barrier()
         t0 = _time.perf_counter()
         old = self.grid
-        new = ProcessGrid(comm, old.global_shape, old.periodic, old.dims, cuts)
+        new = ProcessGrid(comm, old.global_shape, old.periodic, old.dims, cuts, z_capacity=old.z_capacity)
         owners = Migrator(new, self.scene.domain.dx).owners if self.granular is not None else None
         state = redistribute(comm, self.state(), old, new, owners)
         laps, exchange = self.timestep.laps, self.timestep.exchange_seconds

@@ -262,6 +262,7 @@ class Balance:
 
     every: int = 200
     threshold: float = 1.15
+    capacity: float = 2.0  # z planes a block may hold, in units of the equal split's (memory)
 
 
 @dataclass(frozen=True)
@@ -800,9 +801,10 @@ def _parallel(root) -> Parallel:
     balance = None
     b = _table(t, "parallel", "balance", None)
     if b is not None:
-        _keys(b, "parallel.balance", ("every", "threshold"))
+        _keys(b, "parallel.balance", ("every", "threshold", "capacity"))
         balance = Balance(_int(b, "parallel.balance", "every", 200, ge=1),
-                          _num(b, "parallel.balance", "threshold", 1.15, gt=1))
+                          _num(b, "parallel.balance", "threshold", 1.15, gt=1),
+                          _num(b, "parallel.balance", "capacity", 2.0, ge=1))
     return Parallel(grid, balance)
 
 

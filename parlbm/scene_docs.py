@@ -218,6 +218,8 @@ META = {
     "parallel.balance": ("", "dynamic load balancing: slabs re-split to equal measured cost (2+ ranks)"),
     "parallel.balance.every": ("steps", "check interval"),
     "parallel.balance.threshold": ("", "re-split when max/mean cost exceeds it"),
+    "parallel.balance.capacity": ("", "z planes a block may hold, as a multiple of the equal split's: the "
+                                      "populations are allocated for them, so that moving the z cuts compiles nothing"),
     "numerics.precision": ("", "population storage precision"),
 }
 

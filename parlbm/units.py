@@ -545,18 +545,23 @@ def memory_estimate(scene, params: LatticeParams, ranks: int = 1, dims="auto") -
     the particle records and the largest temporary peak. Raises ValueError for a process grid
     that does not fit the ranks or the lattice. Not collective."""
     from decomposition.cartesian import ProcessGrid
+    from parlbm.balancer import grid_for
 
+    zcap = None
+    if dims == scene.parallel.grid:  # the run's own grid and z capacity (a load balancer's)
+        dims, zcap = grid_for(scene, ranks, params.shape)
     grid = ProcessGrid.geometry(ranks, 0, params.shape, scene.domain.periodic, dims)
     block = tuple(-(-n // p) for n, p in zip(params.shape, grid.dims))  # the largest block
     ghosted = tuple(n + 2 for n in block)
     G, L = math.prod(ghosted), math.prod(block)
+    GS = G if zcap is None else ghosted[0] * ghosted[1] * (zcap + 2)  # the populations' copy stride
     shell = G - L
     isz = ITEMSIZE[params.precision]
     parts = {}
     fluid = scene.fluid
     transient, source = 0, "set-up"
     if fluid is not None:
-        parts["populations"] = 2 * Q * G * isz
+        parts["populations"] = 2 * Q * GS * isz
         parts["flags and boundary ids"] = 3 * G
         # wall links: 5 per cell next to a wall or an obstacle (~70 bytes each: 6 int64
         # columns, the no-slip runs, the free-slip and obstacle tables)
@@ -589,7 +594,7 @@ def memory_estimate(scene, params: LatticeParams, ranks: int = 1, dims="auto") -
         if scene.free_surface:
             # mass, phi, share, momentum (4), wall_dm, rho_in: float64; six int64 cell lists,
             # the run buffers (G/2 each), flag_tmp, band_mark, mark_new
-            parts["free surface"] = (3 + 4 + 2) * 8 * G + 6 * 8 * G + 2 * 8 * (G // 2) + 3 * G
+            parts["free surface"] = (3 + 2) * 8 * G + 4 * 8 * GS + 6 * 8 * G + 2 * 8 * (G // 2) + 3 * G
             # send + receive per face: flag, mass, fill, shares, the shell moments (4), both
             # population copies whole (the exchange after a restart), the tau of a rheology
             tau = 8 if fluid.rheology != "newtonian" or fluid.les is not None else 0

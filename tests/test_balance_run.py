@@ -14,7 +14,7 @@ from xdmfcheck import xdmf_problems
 SCENE = os.path.join(REPO, "tests", "scenes", "dambreak_small.toml")
 # snapshots every 40 steps; one balance check at step 100, on the fallback weights (the first
 # interval is not fitted), so the new cuts are the same in every run: one set of new block shapes.
-# PARLBM_BALANCE_FORCE: re-split although a run of 150 steps would not pay for the compile.
+# PARLBM_BALANCE_FORCE: re-split although a run of 150 steps would not pay for it.
 SETS = ["--set", "output.every=0.002", "--set", "output.checkpoint_every=0.005", "--quiet"]
 BALANCE = ["--set", "parallel.balance={every=100, threshold=1.000001}"]
 
@@ -37,8 +37,9 @@ def test_balanced_run_writes_what_the_static_one_writes(tmp_path):
     info = json.load(open(os.path.join(bal, "run.json")))
     assert len(info["rebalance"]) == 1, p.stdout
     r = info["rebalance"][0]
-    assert r["step"] == 100 and r["old_cuts"][0] == [0, 32, 64] and r["new_cuts"][0] != [0, 32, 64]
-    assert r["new_cuts"][1:] == [[0, 8], [0, 32]] and r["seconds"] > 0
+    # with balancing the "auto" grid is z slabs (balancer.grid_for): the z cuts move
+    assert r["step"] == 100 and r["old_cuts"][2] == [0, 16, 32] and r["new_cuts"][2] != [0, 16, 32]
+    assert r["new_cuts"][:2] == [[0, 64], [0, 8]] and r["seconds"] > 0
     assert info["load_balance"]["rebalance_count"] == 1 and info["load_balance"]["cuts"] == r["new_cuts"]
     # the physics did not change: every snapshot to the bit
     assert snapshots(bal) == snapshots(ref) and len(snapshots(bal)) == 5

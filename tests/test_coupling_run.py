@@ -236,7 +236,7 @@ def test_kernel_periodic_images_with_particles_equal_the_halo_copies():
     runs = []
     for wrap in (True, False):
         run = make(path, sets)
-        assert list(run.fluid.wrap) == [1, 1, 0]
+        assert list(run.fluid.wrap[:3]) == [1, 1, 0]
         if not wrap:
             run.fluid.wrap = NO_WRAP
         run.run(150)

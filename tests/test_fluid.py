@@ -119,6 +119,7 @@ def test_prefetching_kernels_give_the_same_bits(rheology):
     """The stream-collide kernels with the next-run prefetch (blocks beyond the last-level
     cache: codegen.wants_prefetch) write the same bits as those without, on runs of cells
     separated by gaps (where the prefetch acts)."""
+    from parlbm.kernels import codegen
     from parlbm.kernels.codegen import stream_collide_kernels
     from parlbm.kernels.codegen_rheology import rheology_kernels
     from parlbm.boundaries import run_chunks
@@ -140,17 +141,16 @@ def test_prefetching_kernels_give_the_same_bits(rheology):
     for prefetch in (False, True):
         Fp = F.copy()
         if rheology is None:
-            k = stream_collide_kernels(shape, prefetch)[0]
-            k(Fp, run_start, run_len, chunk, np.zeros(3, np.int64), 1.0 / 0.8, 1.0 / 0.6, 0.0, 0.0, -1e-5)
+            k = stream_collide_kernels(codegen.layout(shape), prefetch)[0]
+            k(Fp, run_start, run_len, chunk, np.zeros(4, np.int64), 1.0 / 0.8, 1.0 / 0.6, 0.0, 0.0, -1e-5)
         else:
             rh = Rheology(model=rheology, tau0=0.8, tau_y=2e-5)
-            k = rheology_kernels(shape, rh, prefetch)[0]
+            k = rheology_kernels(codegen.layout(shape), rh, prefetch)[0]
             tau = np.full(G, 0.8)
-            k(Fp, run_start, run_len, chunk, np.zeros(3, np.int64), tau, np.zeros(chunk.size, dtype=np.int64), rh.params(), 0.0, 0.0, -1e-5)
+            k(Fp, run_start, run_len, chunk, np.zeros(4, np.int64), tau, np.zeros(chunk.size, dtype=np.int64), rh.params(), 0.0, 0.0, -1e-5)
         out.append(Fp)
-    from parlbm.kernels import codegen
-    assert "prefetch_read(F" in codegen.module_source(shape, True)
-    assert "prefetch_read(F" not in codegen.module_source(shape, False)
+    assert "prefetch_read(F" in codegen.module_source(codegen.layout(shape), True)
+    assert "prefetch_read(F" not in codegen.module_source(codegen.layout(shape), False)
     assert not np.array_equal(out[0], F)
     assert np.array_equal(out[0], out[1])
 
@@ -176,7 +176,7 @@ def test_kernel_periodic_images_equal_the_halo_copies(rheology):
     runs = []
     for wrap in (True, False):
         run = Run(scene_from_dict(d), COMM, None, progress=False)
-        assert list(run.fluid.wrap) == [1, 1, 0]
+        assert list(run.fluid.wrap[:3]) == [1, 1, 0]
         if not wrap:
             run.fluid.wrap = NO_WRAP
         run.run(60)

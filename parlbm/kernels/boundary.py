@@ -336,7 +336,7 @@ def pull_moments(F, base, shape, gx, gy, gz, flag, fluid, rho_out, u_out):
     get rho = 0, u = 0. Interface cells (flag 2) use their own post-collision populations:
     u = (sum f* c - rho g / 2) / rho."""
     nx, ny, nz = shape[0], shape[1], shape[2]
-    G = nx * ny * nz
+    G = F.shape[0] // 38  # the copy stride (codegen.layout)
     sx = 1
     sy = nx
     sz = nx * ny
@@ -379,7 +379,7 @@ def set_equilibrium(F, base, shape, flag, fluid, rho, u):
     """Writes F copy at `base` = f_eq(rho, u) for fluid and interface (flag 2) cells of the
     ghosted block. rho (ghosted shape), u (ghosted shape + (3,))."""
     nx, ny, nz = shape[0], shape[1], shape[2]
-    G = nx * ny * nz
+    G = F.shape[0] // 38  # the copy stride (codegen.layout)
     for k in numba.prange(nz):
         for j in range(ny):
             for i in range(nx):

@@ -1,10 +1,12 @@
-"""Generated D3Q19 stream-collide kernels, specialised to one block shape.
+"""Generated D3Q19 stream-collide kernels, specialised to one block layout.
 
 Why generated: LLVM vectorises the fused pull stream-collide only when every population
 address is one base pointer plus a compile-time constant (so it can prove that the 19 reads
 and 19 writes of one cell never overlap across iterations). Both population copies live in
-one flat array F of length 2 * 19 * G (G = cells of the ghosted block); copy `p` holds
-population q of flat cell n at F[(p * 19 + q) * G + n]. Cells are numbered with x fastest
+one flat array F of length 2 * 19 * G (G, the copy stride: the cells of the ghosted block,
+or more when the array is allocated at a capacity of z planes); copy `p` holds population q
+of flat cell n at F[(p * 19 + q) * G + n]. A kernel depends on nx, ny and G only (`layout`):
+the z planes of a block are a run-time bound. Cells are numbered with x fastest
 (Fortran order of [i, j, k]: n = i + nx (j + ny k)), so runs of fluid cells follow the flow
 direction of typical scenes (long in x, thin in z). Each parity (read copy 0 and write 1,
 or the reverse) is its own kernel with constant offsets. Measured on the 2-core VM, 128^3:
@@ -12,7 +14,7 @@ runtime strides gave scalar code (~40 MLUPS fp64), constants give AVX code (60-6
 ~150 fp32).
 
 The source is written to a cache folder and imported, so numba's on-disk cache
-(cache=True) makes the second run of the same shape free of compile time.
+(cache=True) makes the second run of the same layout free of compile time.
 """
 from __future__ import annotations
 
@@ -52,6 +54,20 @@ def cell_strides(shape) -> tuple[int, int, int]:
     return 1, nx, nx * ny
 
 
+def layout(shape, copy_cells=None) -> tuple[int, int, int]:
+    """What a generated kernel is specialised to: (nx, ny, copy stride) of a ghosted block
+    `shape`, the copy stride (cells between population copies q and q + 1 in F) being
+    `copy_cells` (at least the block's cells; default: them). The number of z planes is not
+    in it: blocks that differ only along z, the slowest axis, with the same copy stride (a
+    population array allocated at a capacity of z planes), share their kernels, so a load
+    balancer that moves z cuts compiles nothing (parlbm.balancer)."""
+    nx, ny, nz = (int(v) for v in shape)
+    G = nx * ny * nz if copy_cells is None else int(copy_cells)
+    if G < nx * ny * nz:
+        raise ValueError(f"copy stride {G} below the {nx * ny * nz} cells of block {nx} x {ny} x {nz}")
+    return nx, ny, G
+
+
 def _dot(q: int, v: tuple[str, str, str]) -> str:
     s = "".join(("+" if c == 1 else "-") + x for c, x in zip(C[q], v) if c != 0)
     return "(" + s + ")"
@@ -74,12 +90,12 @@ def moments_lines(indent: str = "            ", g=("gx", "gy", "gz")) -> list[st
     return out
 
 
-def pull_and_moments_lines(shape, src: int) -> list[str]:
+def pull_and_moments_lines(lay, src: int) -> list[str]:
     """Kernel body lines (12-space indent, cell index `n`): pull the 19 populations f0..f18
     of copy `src` with constant offsets, then moments_lines. Shared by the constant-tau and
-    the rheology generators."""
-    G = int(np.prod(shape))
-    sx, sy, sz = cell_strides(shape)
+    the rheology generators. `lay`: the layout (nx, ny, copy stride)."""
+    G = lay[2]
+    sx, sy, sz = cell_strides(lay)
     out = []
     for q in range(19):
         o = int(C[q][0] * sx + C[q][1] * sy + C[q][2] * sz)
@@ -87,15 +103,15 @@ def pull_and_moments_lines(shape, src: int) -> list[str]:
     return out + moments_lines()
 
 
-def next_run_prefetch_lines(shape, src: int, dst: int) -> list[str]:
+def next_run_prefetch_lines(lay, src: int, dst: int) -> list[str]:
     """Kernel body lines (8-space indent, in the loop over runs r of chunk c): prefetch every
     cache line the next run reads (19 pull streams of copy `src`) and writes (19 streams of
     copy `dst`), unless it starts within 8 cells of this run's end (the hardware prefetcher
     then already streams it: fluid boxes). Measured on the 2-core VM, 3-D dam break 256 x 64 x
     128 at step 200 (runs of 65 cells, 190 cells apart): stream-collide 26.8 -> 20.0 ns per
-    cell; from the cache (the 128 tank) 5-10% slower, hence wants_prefetch."""
-    G = int(np.prod(shape))
-    sx, sy, sz = cell_strides(shape)
+    cell; from the cache (the 128 tank) 5-10% slower, hence wants_prefetch. `lay`: layout."""
+    G = lay[2]
+    sx, sy, sz = cell_strides(lay)
     out = ["        if r + 1 < chunk[c + 1]:",
            "            m0 = np.uint64(run_start[r + 1])",
            "            if m0 > n0 + np.uint64(run_len[r] + 8):",
@@ -138,7 +154,7 @@ def collide_lines(G: int, dst: int, indent: str = "            ", rates=("omp", 
     return out
 
 
-def run_loop_lines(shape, src: int, dst: int, prefetch: bool, per_chunk=()) -> list[str]:
+def run_loop_lines(lay, src: int, dst: int, prefetch: bool, per_chunk=()) -> list[str]:
     """Kernel body lines: threads over the chunks of runs, the runs of a chunk (`per_chunk`:
     lines at the start of each chunk, 6-space indent), the next run's prefetch and the cells
     n of the run (the body goes at 12-space indent). Shared by the constant-tau and the
@@ -147,12 +163,12 @@ def run_loop_lines(shape, src: int, dst: int, prefetch: bool, per_chunk=()) -> l
          "      for r in range(chunk[c], chunk[c + 1]):",
          "        n0 = np.uint64(run_start[r])"]
     if prefetch:
-        L.extend(next_run_prefetch_lines(shape, src, dst))
+        L.extend(next_run_prefetch_lines(lay, src, dst))
     return L + ["        for t in range(np.uint64(run_len[r])):",
                 "            n = n0 + t"]
 
 
-def wrap_lines(shape, dst: int) -> list[str]:
+def wrap_lines(lay, dst: int) -> list[str]:
     """Kernel body lines (8-space indent, after the cells of run r): the periodic images of
     the populations just written to copy `dst`, on the axes a where ``wrap[a]`` is 1 (periodic
     with this block alone along them). A cell on the last interior layer of such an axis
@@ -162,26 +178,27 @@ def wrap_lines(shape, dst: int) -> list[str]:
     exchange's copies within the block would write (decomposition.halo, `local`), written
     while the cell's cache lines are hot: the x faces are strided in memory (x fastest) and
     copying them cold cost 8% of a periodic 96^3 step. Cells outside the runs (solids) get no
-    images: the wall links fill the ghost slots the kernels read."""
-    G = int(np.prod(shape))
-    N = [int(v) for v in shape]
-    st = cell_strides(shape)
-    nx, ny = N[0], N[1]
+    images: the wall links fill the ghost slots the kernels read. `lay`: the layout (nx, ny,
+    copy stride); the block's ghosted z planes come at run time as ``wrap[3]`` (layout)."""
+    nx, ny, G = lay
+    N = (nx, ny)
+    st = cell_strides(lay)
     out = ["        if wrap[0] | wrap[1] | wrap[2]:",
            f"            i0 = np.int64(n0 % np.uint64({nx}))",
            f"            row = np.int64(n0 // np.uint64({nx}))",
            f"            j = row % {ny}",
            f"            k = row // {ny}",
+           f"            zo = np.uint64((wrap[3] - 2) * {nx * ny})",
            f"            ylo = wrap[1] == 1 and j == 1",
-           f"            yhi = wrap[1] == 1 and j == {N[1] - 2}",
+           f"            yhi = wrap[1] == 1 and j == {ny - 2}",
            f"            zlo = wrap[2] == 1 and k == 1",
-           f"            zhi = wrap[2] == 1 and k == {N[2] - 2}",
+           f"            zhi = wrap[2] == 1 and k == wrap[3] - 2",
            "            ln = np.int64(run_len[r])",
            "            stp = 1 if (ylo or yhi or zlo or zhi) else max(ln - 1, 1)",
            "            for t in range(0, ln, stp):",
            "                i = i0 + t",
            "                xlo = wrap[0] == 1 and i == 1",
-           f"                xhi = wrap[0] == 1 and i == {N[0] - 2}",
+           f"                xhi = wrap[0] == 1 and i == {nx - 2}",
            "                if xlo or xhi or ylo or yhi or zlo or zhi:",
            "                    n = n0 + np.uint64(t)"]
     for q in range(1, 19):
@@ -190,46 +207,46 @@ def wrap_lines(shape, dst: int) -> list[str]:
         for m in range(1, 1 << len(axes)):
             sub = [a for b, a in enumerate(axes) if m >> b & 1]
             cond = " and ".join("xyz"[a] + ("hi" if C[q][a] > 0 else "lo") for a in sub)
-            off = sum(int(C[q][a]) * (N[a] - 2) * st[a] for a in sub)
+            off = sum(int(C[q][a]) * (N[a] - 2) * st[a] for a in sub if a < 2)
+            z = "" if 2 not in sub else (" - zo" if C[q][2] > 0 else " + zo")
             out += [f"                    if {cond}:",
-                    f"                        F[n + np.uint64({base - off})] = F[n + np.uint64({base})]"]
+                    f"                        F[n + np.uint64({base - off}){z}] = F[n + np.uint64({base})]"]
     return out
 
 
-def _stream_collide_src(name: str, shape, src: int, dst: int, prefetch: bool) -> str:
+def _stream_collide_src(name: str, lay, src: int, dst: int, prefetch: bool) -> str:
     """TRT (BGK when omm == omp) with Guo forcing of the body acceleration g (force rho*g).
 
     Reads F copy `src` (post-collision, ghosts and solid slots filled), writes copy `dst`
     for the cells in the runs [run_start[r], run_start[r] + run_len[r]) of flat indices.
     """
-    nx, ny, nz = shape
-    G = nx * ny * nz
-    sx, sy, sz = cell_strides(shape)
+    G = lay[2]
     L = [
         "@numba.njit(parallel=True, cache=True)",
         f"def {name}(F, run_start, run_len, chunk, wrap, omp, omm, gx, gy, gz):",
         f'    """Reads F[{src}-copy] at pull neighbours; writes F[{dst}-copy] of run cells and their',
-        '    periodic images on the axes wrap[a] = 1 (codegen.wrap_lines). Threads take chunks of',
-        '    runs [chunk[c], chunk[c+1]) holding about equal cell counts."""',
+        '    periodic images on the axes wrap[a] = 1 (codegen.wrap_lines; wrap[3]: the ghosted z',
+        '    planes). Threads take chunks of runs [chunk[c], chunk[c+1]) holding about equal cell',
+        '    counts."""',
         "    sp = 1.0 - 0.5 * omp",
         "    sm = 1.0 - 0.5 * omm",
     ]
-    L.extend(run_loop_lines(shape, src, dst, prefetch))
-    L.extend(pull_and_moments_lines(shape, src))
+    L.extend(run_loop_lines(lay, src, dst, prefetch))
+    L.extend(pull_and_moments_lines(lay, src))
     L.extend(collide_lines(G, dst))
-    L.extend(wrap_lines(shape, dst))
+    L.extend(wrap_lines(lay, dst))
     return "\n".join(L) + "\n"
 
 
-def module_source(shape, prefetch: bool = True) -> str:
+def module_source(lay, prefetch: bool = True) -> str:
     head = (
-        '"""Generated by parlbm.kernels.codegen for the ghosted block shape '
-        f'{tuple(int(s) for s in shape)}. Do not edit."""\n'
+        '"""Generated by parlbm.kernels.codegen for the layout (nx, ny, copy stride) '
+        f'{tuple(int(s) for s in lay)}. Do not edit."""\n'
         "import numba\nimport numpy as np\n\n"
         "from parlbm.kernels.prefetch import prefetch_read, prefetch_write\n\n\n"
     )
-    return head + _stream_collide_src("stream_collide_01", shape, 0, 1, prefetch) + "\n\n" + _stream_collide_src(
-        "stream_collide_10", shape, 1, 0, prefetch
+    return head + _stream_collide_src("stream_collide_01", lay, 0, 1, prefetch) + "\n\n" + _stream_collide_src(
+        "stream_collide_10", lay, 1, 0, prefetch
     )
 
 
@@ -279,19 +296,19 @@ def load_generated(modname: str, src: str):
     return mod
 
 
-def stream_collide_kernels(shape, prefetch: bool = True):
-    """(kernel reading copy 0 -> writing copy 1, kernel 1 -> 0) for a ghosted block shape;
-    `prefetch`: with next_run_prefetch_lines (see wants_prefetch)."""
-    shape = tuple(int(s) for s in shape)
-    key = shape + (bool(prefetch),)
+def stream_collide_kernels(lay, prefetch: bool = True):
+    """(kernel reading copy 0 -> writing copy 1, kernel 1 -> 0) for a layout (nx, ny, copy
+    stride: see layout); `prefetch`: with next_run_prefetch_lines (see wants_prefetch)."""
+    lay = tuple(int(s) for s in lay)
+    key = lay + (bool(prefetch),)
     if key in _LOADED:
         return _LOADED[key]
-    src = module_source(shape, prefetch)
+    src = module_source(lay, prefetch)
     h = hashlib.sha1()
     for path in (__file__, os.path.join(os.path.dirname(__file__), "prefetch.py")):
         with open(path, "rb") as fh:
             h.update(fh.read())
     tag = hashlib.sha1(src.encode()).hexdigest()[:10]
-    mod = load_generated(f"parlbm_sc_{shape[0]}_{shape[1]}_{shape[2]}_{h.hexdigest()[:10]}_{tag}", src)
+    mod = load_generated(f"parlbm_sc_{lay[0]}_{lay[1]}_g{lay[2]}_{h.hexdigest()[:10]}_{tag}", src)
     _LOADED[key] = (mod.stream_collide_01, mod.stream_collide_10)
     return _LOADED[key]

@@ -199,6 +199,35 @@ def test_resplits_change_nothing_in_a_dam_break():
 
 
 @pytest.mark.mpi(min_size=2)
+@pytest.mark.skipif(WORLD.size not in (2, 3), reason="cut sets for 2 and 3 ranks")
+def test_z_resplits_compile_nothing_and_change_nothing():
+    """With parallel.balance the "auto" grid is z slabs whose populations are allocated at a
+    z capacity (balancer.grid_for): re-splits every 20 steps through three sets of z cuts keep
+    the compiled stream-collide kernels (the same objects: no layout is new) and give the
+    state and fields of the run without balancing (x slabs) to the bit."""
+    from parlbm.balancer import Balancer
+
+    path = os.path.join(SCENES, "dambreak_small.toml")
+    steps = 200
+    ref = Run(load_scene(path), WORLD, None, progress=False)
+    ref.run(steps)
+    run = Run(load_scene(path, ["parallel.balance={every=20, threshold=1.000001}"]), WORLD, None, progress=False)
+    p = WORLD.size
+    assert run.grid.dims == (1, 1, p) and run.grid.z_capacity == min(32, -(-2 * 32 // p))
+    sets = {2: [(0, 6, 32), (0, 26, 32), (0, 16, 32)], 3: [(0, 6, 17, 32), (0, 12, 26, 32), (0, 11, 22, 32)]}[p]
+    sets = [((0, 64), (0, 8), c) for c in sets]
+    kernels = run.fluid.kernels
+    bal = Balancer(run, every=20, force=True, propose=cycling(sets), log=False).attach()
+    run.run(steps)
+    assert run.rebalance_count == steps // 20  # every check moves the z cuts
+    assert run.fluid.kernels is kernels
+    assert_same_state(gathered_state(ref), gathered_state(run), wet_cells(ref))
+    for name in ("fill", "flag", "velocity", "density", "pressure"):
+        assert np.array_equal(assembled(run, run.fields([name])[name]), assembled(ref, ref.fields([name])[name])), name
+    assert len(bal.history) == run.rebalance_count
+
+
+@pytest.mark.mpi(min_size=2)
 def test_resplit_keeps_the_fluid_mass():
     """A re-split to very uneven blocks and back: the liquid mass to the bit."""
     sc = load_scene(os.path.join(SCENES, "dambreak_small.toml"))

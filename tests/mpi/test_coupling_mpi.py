@@ -130,3 +130,25 @@ def test_resplit_continues_bit_for_bit(scene_path):
     a.resplit(cuts)
     assert [list(c) for c in a.grid.cuts] == cuts
     assert_same(ref, gathered(a.run(N), comm), f"re-split to {cuts[0]}")
+
+
+def test_z_capacity_resplit_continues_bit_for_bit(scene_path):
+    """Slabs along z with the populations allocated at a z capacity (parallel.balance:
+    balancer.grid_for; the copy stride of F above the block's cells, which every coupling
+    kernel indexes with), re-split along z in the middle of the run: the straight serial
+    run's bits, and the same compiled stream-collide kernels after the re-split. The box is
+    30 cells tall here: 3 slabs of at least 9 planes (the coupling's ghost range)."""
+    comm = MPI.COMM_WORLD
+    tall = ["domain.size=[0.036, 0.03, 0.03]"]
+    ref = serial(lambda: gathered(make(scene_path, MPI.COMM_SELF, sets=tall).run(2 * N), MPI.COMM_SELF))
+    sets = tall + [f"parallel.grid=[1,1,{comm.size}]", "parallel.balance={every=100000}"]
+    a = make(scene_path, comm, sets=sets).run(N)
+    assert a.grid.z_capacity == min(30, -(-2 * 30 // comm.size))
+    assert a.fluid.GS > a.fluid.G
+    kernels = a.fluid.kernels
+    n = comm.size
+    cuts = [list(c) for c in a.grid.cuts]
+    cuts[2] = [0] + [int(30 * k / n) - 1 for k in range(1, n)] + [30]
+    a.resplit(cuts)
+    assert a.fluid.kernels is kernels
+    assert_same(ref, gathered(a.run(N), comm), f"z re-split to {cuts[2]}")
