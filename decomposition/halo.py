@@ -51,13 +51,37 @@ def _region(shape, side, ghost):
     return tuple(out)
 
 
+SPIN_ONLY = False
+"""Whether waits poll with sched_yield alone (set_wait_policy): when every rank has cores of
+its own. A sleep lasts at least ~60 us (the kernel's timer slack), and a free-surface step
+waits at up to eight exchanges."""
+
+
+def set_wait_policy(comm, threads: int = 1) -> bool:
+    """Let wait_yielding poll without sleeping when the ranks of this node times `threads`
+    fit its cores (this process's CPU affinity), else nap (more ranks than cores: a rank that
+    polls steals the core of the rank it waits for). The same choice on every rank of a node.
+    Returns it. Collective."""
+    global SPIN_ONLY
+    node = comm.Split_type(MPI.COMM_TYPE_SHARED)
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count() or 1
+    fits = node.Get_size() * max(1, int(threads)) <= cores
+    SPIN_ONLY = bool(node.allreduce(fits, op=MPI.LAND))
+    node.Free()
+    return SPIN_ONLY
+
+
 def wait_yielding(requests, spins: int = 50, nap: float = 2e-5):
-    """MPI.Request.Waitall that gives the core away while it waits: a few polls with
-    sched_yield, then short sleeps. Costs a few microseconds when messages are already there."""
+    """MPI.Request.Waitall that gives the core away while it waits: polls with sched_yield,
+    after `spins` of them short sleeps (unless SPIN_ONLY). Costs a few microseconds when
+    messages are already there."""
     n = 0
     while not MPI.Request.Testall(requests):
         n += 1
-        if n < spins:
+        if n < spins or SPIN_ONLY:
             os.sched_yield()
         else:
             time.sleep(nap)

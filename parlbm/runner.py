@@ -57,8 +57,12 @@ class Run:
             for v in self.verdicts:
                 if v.level == "warn":
                     print(f"warning: {v.message}", file=sys.stderr, flush=True)
+        import numba
+
+        from decomposition.halo import set_wait_policy
         from parlbm.balancer import grid_for
 
+        set_wait_policy(comm, numba.get_num_threads())  # poll without naps when the ranks have cores of their own
         dims, zcap = grid_for(scene, comm.Get_size(), p.shape, cuts)
         self.grid = ProcessGrid(comm, p.shape, scene.domain.periodic, dims, cuts, z_capacity=zcap)
         self.sub = Subdomain(self.grid)

@@ -117,6 +117,12 @@ def gathered_state(run):
         elif kind == "particles":
             parts = WORLD.allgather({c: np.asarray(v) for c, v in data.items()})
             cols = {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
+            words = [c[:-3] for c in cols if c.endswith("_hi")]
+            if len(cols) == 3 and len(words) == 1:  # one exact integer per rank (phases.int_entry): the total
+                from parlbm.phases import int_total
+
+                out[f"{name}/total"] = np.array([str(int_total(cols, words[0]))])
+                continue
             order = np.argsort(cols["id"], kind="stable")
             for c, v in cols.items():
                 out[f"{name}/{c}"] = v[order]
@@ -141,8 +147,6 @@ def assert_same_state(a, b, wet=None):
     a gas cell that turns interface gets new populations)."""
     assert sorted(a) == sorted(b)
     for name in a:
-        if name == "fluid/boundary_inflow/id":  # the rank of each book
-            continue
         x, y = a[name], b[name]
         assert x.dtype == y.dtype and x.shape == y.shape, name
         if name == "fluid/f" and wet is not None:
@@ -225,6 +229,46 @@ def test_z_resplits_compile_nothing_and_change_nothing():
     for name in ("fill", "flag", "velocity", "density", "pressure"):
         assert np.array_equal(assembled(run, run.fields([name])[name]), assembled(ref, ref.fields([name])[name])), name
     assert len(bal.history) == run.rebalance_count
+
+
+@pytest.mark.mpi(min_size=2)
+@pytest.mark.skipif(WORLD.size not in (2, 3), reason="cut sets for 2 and 3 ranks")
+def test_z_resplits_change_nothing_with_grains_through_a_surface():
+    """Spheres and clumps falling through the surface of a Bingham pool (the scene of
+    tests/mpi/test_coupling_fs_mpi.py, 36 cells tall here), balanced on z slabs and re-split
+    every 25 steps through three sets of z cuts while grains straddle them: after every step
+    each particle id is on exactly one rank; state, fields and particles are those of the run
+    without balancing (x slabs) to the bit."""
+    from parlbm.balancer import Balancer
+    from parlbm.simulation import Schedule
+
+    path = os.path.join(SCENES, "coupling_free_surface.toml")
+    tall = ["domain.size=[0.036, 0.012, 0.036]"]
+    steps = 200
+    ref = Run(load_scene(path, tall), WORLD, None, progress=False)
+    ref.run(steps)
+    run = Run(load_scene(path, tall + ["parallel.balance={every=25, threshold=1.000001}"]), WORLD, None,
+              progress=False)
+    p = WORLD.size
+    assert run.grid.dims == (1, 1, p)
+    sets = {2: [(0, 10, 36), (0, 24, 36), (0, 18, 36)], 3: [(0, 8, 20, 36), (0, 14, 26, 36), (0, 12, 24, 36)]}[p]
+    sets = [((0, 36), (0, 12), c) for c in sets]
+    bal = Balancer(run, every=25, force=True, propose=cycling(sets), log=False).attach()
+    total = run.granular.n_global
+    seen = []
+
+    def check(sim):
+        s = run.granular.store
+        ids = np.concatenate(WORLD.allgather(s.id[:s.n].copy()))
+        assert len(ids) == total and len(np.unique(ids)) == total, f"step {sim.step}"
+        seen.append(sim.step)
+
+    run.sim.add_callback(Schedule.every_steps(1), check)
+    run.run(steps)
+    assert len(seen) == steps and run.rebalance_count == steps // 25 == len(bal.history)
+    assert_same_state(gathered_state(ref), gathered_state(run), wet_cells(ref))
+    for name in ("fill", "flag", "velocity", "pressure"):
+        assert np.array_equal(assembled(run, run.fields([name])[name]), assembled(ref, ref.fields([name])[name])), name
 
 
 @pytest.mark.mpi(min_size=2)
