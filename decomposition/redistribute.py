@@ -4,8 +4,9 @@ The state is a registry ``{name: (kind, data)}`` (see parlbm.checkpoint for the 
 
 ``"field"``
     ``data``: ``components + (lx, ly, lz)``, this rank's interior block on the old grid. Each
-    rank sends the overlap of its old block with every new block to that block's rank (one
-    Alltoallv of bytes for all the fields); it returns its new interior block.
+    rank sends the overlap of its old block with every other rank's new block to that rank
+    (one Alltoallv of bytes for all the fields) and copies the overlap with its own new block
+    in place; it returns its new interior block.
 ``"particles"``
     ``data``: ``{column: array}``. With a position column (``position``, shape (N, 3)) every
     row goes to the rank that owns its position on the new grid (``owners``); without one
@@ -84,7 +85,7 @@ def redistribute_fields(comm, fields, old_grid, new_grid):
     for r in range(size):
         box = _overlap(old_ext[me], new_ext[r])
         chunks = []
-        if box is not None:
+        if box is not None and r != me:  # what stays on this rank is copied below, not sent
             sl = _local(box, old_ext[me])
             for n in names:
                 a = np.asarray(fields[n])
@@ -94,15 +95,19 @@ def redistribute_fields(comm, fields, old_grid, new_grid):
     for r in range(size):
         box = _overlap(old_ext[r], new_ext[me])
         boxes.append(box)
-        cells = 0 if box is None else int(np.prod([hi - lo for lo, hi in box]))
+        cells = 0 if box is None or r == me else int(np.prod([hi - lo for lo, hi in box]))
         recv_counts.append(sum(cells * int(np.prod(meta[n][0], dtype=np.int64)) * meta[n][1].itemsize
                                for n in names))
     got = _alltoallv(comm, parts, recv_counts)
     my_shape = tuple(hi - lo for lo, hi in new_ext[me])
     out = {n: np.empty(meta[n][0] + my_shape, meta[n][1]) for n in names}
+    if boxes[me] is not None:  # the overlap of the old and the new block: one copy
+        src, dst = _local(boxes[me], old_ext[me]), _local(boxes[me], new_ext[me])
+        for n in names:
+            out[n][(Ellipsis,) + dst] = np.asarray(fields[n])[(Ellipsis,) + src]
     for r in range(size):
         box = boxes[r]
-        if box is None:
+        if box is None or r == me:
             continue
         sl = _local(box, new_ext[me])
         bshape = tuple(hi - lo for lo, hi in box)

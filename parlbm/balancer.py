@@ -22,8 +22,8 @@ cost (Balancer._corrected, half-way in the logarithm): the fit sets how the cost
 over the planes, the measurement corrects how much each slab costs.
 
 A re-split is done only when it pays: the predicted seconds saved over the next checks (at
-most HORIZON of them, and not past the run's end) must exceed its cost, the last re-split's
-seconds plus, for block widths the run has not had, the compile of their kernels (the last
+most HORIZON of them, at most as many as the last re-split's cuts lasted, and not past the
+run's end) must exceed its cost, the last re-split's seconds plus, for block widths the run has not had, the compile of their kernels (the last
 one measured; COMPILE_SECONDS before).
 
 Collective: maybe_rebalance must be called on every rank at the same step (a Simulation
@@ -160,15 +160,20 @@ class Balancer:
     def worth(self, step, new, step_seconds, pred_old, pred_new):
         """(predicted seconds saved, predicted seconds spent) by re-splitting to `new` now.
         Saved: the slowest rank's work per step (`step_seconds`) times the predicted drop of
-        max/mean, over the steps to the end of the run, at most HORIZON checks (the load keeps
-        changing). Spent: the last re-split's seconds, plus the compile of the kernels of
+        max/mean, over the steps to the end of the run, at most HORIZON checks and at most the
+        steps the last re-split's cuts lasted (the load keeps changing). Spent: the last
+        re-split's seconds and those of the first steps after it, plus the compile of the kernels of
         block widths this run has not had yet (the last such compile, COMPILE_SECONDS before
         one was measured; a width whose kernels are in numba's disk cache costs less, which
         this does not know). Local (every rank has the same numbers)."""
         run = self.run
-        horizon = max(0, min(run.sim.stop_step - step, HORIZON * self.every))
+        # how long a re-split pays: the steps the last one's cuts lasted (the flow moves the
+        # load on at about that pace), at most HORIZON checks
+        lasted = step - self.history[-1]["step"] if self.history else HORIZON * self.every
+        horizon = max(0, min(run.sim.stop_step - step, HORIZON * self.every, lasted))
         saved = step_seconds * max(0.0, 1.0 - pred_new / pred_old) * horizon
-        spent = self.history[-1]["seconds"] if self.history else 0.1
+        last = self.history[-1] if self.history else {"seconds": 0.1}
+        spent = last["seconds"] + last.get("first_step_seconds", 0.0)
         if run.fluid is not None and not self._widths(new) <= self._seen:
             spent += self.compile_seconds
         return saved, spent

@@ -95,3 +95,39 @@ def test_new_cuts_minimax_against_brute_force():
                    for c in itertools.combinations(range(1, n), p - 1)
                    if min(np.diff((0,) + c + (n,))) >= mw)
         assert got <= best * (1 + 1e-6) + 1e-9 * costs.sum()
+
+
+def test_resplit_pays_over_as_long_as_the_last_cuts_lasted():
+    """Balancer.worth: the predicted saving runs over at most HORIZON checks, the steps to the
+    end, and the steps the last re-split's cuts lasted; the cost is the last re-split's seconds
+    and those of the first steps after it."""
+    from types import SimpleNamespace
+
+    from parlbm.balancer import HORIZON, Balancer
+
+    b = Balancer.__new__(Balancer)
+    b.run = SimpleNamespace(sim=SimpleNamespace(stop_step=100000), fluid=None)
+    b.every, b.history = 100, []
+    # 10% drop of max/mean at 2 ms per step: no re-split yet, HORIZON checks
+    saved, spent = b.worth(1000, None, 2e-3, 1.1, 0.99)
+    assert abs(saved - 2e-3 * 0.1 * HORIZON * 100) < 1e-12 and spent == 0.1
+    b.history = [{"step": 700, "seconds": 0.4, "first_step_seconds": 0.05}]
+    saved, spent = b.worth(1000, None, 2e-3, 1.1, 0.99)  # the last cuts lasted 300 steps
+    assert abs(saved - 2e-3 * 0.1 * 300) < 1e-12 and abs(spent - 0.45) < 1e-12
+    b.run.sim.stop_step = 1100  # 100 steps left
+    assert abs(b.worth(1000, None, 2e-3, 1.1, 0.99)[0] - 2e-3 * 0.1 * 100) < 1e-12
+
+
+def test_new_cuts_keep_blocks_within_the_capacity():
+    """All the cost in the first planes: without a bound the last block takes the rest; with
+    max_width (a z capacity) no block is wider, and the split stays the cheapest within it."""
+    c = np.zeros(100)
+    c[:10] = 1.0
+    free = B.new_cuts(c, 2, 4)
+    assert free[1] <= 10 and free[2] - free[1] > 60
+    cut = B.new_cuts(c, 2, 4, max_width=60)
+    assert max(b - a for a, b in zip(cut, cut[1:])) <= 60 and 40 <= cut[1] <= 60
+    three = B.new_cuts(c, 3, 4, max_width=40)
+    assert max(b - a for a, b in zip(three, three[1:])) <= 40 and three[-1] == 100
+    with pytest.raises(ValueError):
+        B.new_cuts(c, 2, 4, max_width=49)  # 100 planes do not fit two blocks of 49
