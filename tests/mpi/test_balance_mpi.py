@@ -176,6 +176,26 @@ def x_cuts(run, xs):
     return [(tuple(x), (0, g[1]), (0, g[2])) for x in xs]
 
 
+def check_ids_every_step(run, extra=None):
+    """After every step of `run`: each particle id on exactly one rank (then `extra(sim)`).
+    Returns the list of the steps checked."""
+    from parlbm.simulation import Schedule
+
+    total = run.granular.n_global
+    seen = []
+
+    def check(sim):
+        s = run.granular.store
+        ids = np.concatenate(WORLD.allgather(s.id[:s.n].copy()))
+        assert len(ids) == total and len(np.unique(ids)) == total, f"step {sim.step}"
+        if extra is not None:
+            extra(sim)
+        seen.append(sim.step)
+
+    run.sim.add_callback(Schedule.every_steps(1), check)
+    return seen
+
+
 @pytest.mark.mpi(min_size=3)
 @pytest.mark.skipif(WORLD.size != 3, reason="cut sets for 3 ranks: run on 3 ranks")
 def test_resplits_change_nothing_in_a_dam_break():
@@ -240,7 +260,6 @@ def test_z_resplits_change_nothing_with_grains_through_a_surface():
     each particle id is on exactly one rank; state, fields and particles are those of the run
     without balancing (x slabs) to the bit."""
     from parlbm.balancer import Balancer
-    from parlbm.simulation import Schedule
 
     path = os.path.join(SCENES, "coupling_free_surface.toml")
     tall = ["domain.size=[0.036, 0.012, 0.036]"]
@@ -254,16 +273,7 @@ def test_z_resplits_change_nothing_with_grains_through_a_surface():
     sets = {2: [(0, 10, 36), (0, 24, 36), (0, 18, 36)], 3: [(0, 8, 20, 36), (0, 14, 26, 36), (0, 12, 24, 36)]}[p]
     sets = [((0, 36), (0, 12), c) for c in sets]
     bal = Balancer(run, every=25, force=True, propose=cycling(sets), log=False).attach()
-    total = run.granular.n_global
-    seen = []
-
-    def check(sim):
-        s = run.granular.store
-        ids = np.concatenate(WORLD.allgather(s.id[:s.n].copy()))
-        assert len(ids) == total and len(np.unique(ids)) == total, f"step {sim.step}"
-        seen.append(sim.step)
-
-    run.sim.add_callback(Schedule.every_steps(1), check)
+    seen = check_ids_every_step(run)
     run.run(steps)
     assert len(seen) == steps and run.rebalance_count == steps // 25 == len(bal.history)
     assert_same_state(gathered_state(ref), gathered_state(run), wet_cells(ref))
@@ -295,7 +305,6 @@ def test_resplits_keep_every_clump_once():
     step each id is owned by exactly one rank; the particle state is the run's without
     re-splits to the bit."""
     from parlbm.balancer import Balancer
-    from parlbm.simulation import Schedule
     from test_dem_scenes import clump_bed
 
     sc = clump_bed(grid=[WORLD.size, 1, 1])
@@ -310,20 +319,14 @@ def test_resplits_keep_every_clump_once():
     mid = list(run.grid.cuts[0])
     sets = x_cuts(run, [low, high, mid])
     bal = Balancer(run, every=10, force=True, propose=cycling(sets), log=False).attach()
-    total = run.granular.n_global
-    seen = []
 
-    def check(sim):
+    def inside(sim):  # the owner holds the centre: positions inside its block (or just moved out)
         s = run.granular.store
-        ids = np.concatenate(WORLD.allgather(s.id[:s.n].copy()))
-        assert len(ids) == total and len(np.unique(ids)) == total, f"step {sim.step}"
-        # the owner holds the centre: positions inside its block
         x = s.x[:s.n, 0] / sc.domain.dx
         lo, hi = run.grid.extent()[0]
-        assert np.all((x >= lo - 0.1) & (x <= hi + 0.1)), f"step {sim.step}"  # (or just moved out)
-        seen.append(sim.step)
+        assert np.all((x >= lo - 0.1) & (x <= hi + 0.1)), f"step {sim.step}"
 
-    run.sim.add_callback(Schedule.every_steps(1), check)
+    seen = check_ids_every_step(run, inside)
     run.run(steps)
     assert len(seen) == steps and run.rebalance_count == steps // 10
     assert len(bal.history) == run.rebalance_count
