@@ -212,7 +212,8 @@ META = {
     "output.compression_level": ("", "gzip level", {"default": "4", "rule": 'must be <= 9; needs compression = "gzip"'}),
     "output.report": ("", "write DIR/report/ (plots and summary.md, as `parlbm report DIR`) when the run ends",
                       {"default": "false"}),
-    "parallel.grid": ("", 'process grid: "auto" (slabs along the longest axis) or [px, py, pz]',
+    "parallel.grid": ("", 'process grid: "auto" (slabs along the longest axis; with parallel.balance along z when '
+                          'z has 8 planes per rank or more) or [px, py, pz]',
                       {"type": 'string or [int, int, int]', "rule": '"auto" or 3 positive integers; '
                                                                    'their product must be the rank count'}),
     "parallel.balance": ("", "dynamic load balancing: slabs re-split to equal measured cost (2+ ranks)"),
