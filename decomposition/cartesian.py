@@ -249,8 +249,7 @@ class Subdomain:
         self.stop = np.array([e[1] for e in ext], dtype=np.int64)
         self.shape = self.stop - self.start
         self.ghosted_shape = tuple(int(n) + 2 * self.ghost for n in self.shape)
-        zcap = getattr(grid, "z_capacity", None)
-        nz = self.ghosted_shape[2] if zcap is None else zcap + 2 * self.ghost
+        nz = self.ghosted_shape[2] if grid.z_capacity is None else grid.z_capacity + 2 * self.ghost
         self.copy_cells = self.ghosted_shape[0] * self.ghosted_shape[1] * nz
 
     def __repr__(self):

@@ -23,8 +23,8 @@ over the planes, the measurement corrects how much each slab costs.
 
 A re-split is done only when it pays: the predicted seconds saved over the next checks (at
 most HORIZON of them, at most as many as the last re-split's cuts lasted, and not past the
-run's end) must exceed its cost, the last re-split's seconds plus, for block widths the run has not had, the compile of their kernels (the last
-one measured; COMPILE_SECONDS before).
+run's end) must exceed its cost, the last re-split's seconds plus, for block widths the run
+has not had, the compile of their kernels (the last one measured; COMPILE_SECONDS before).
 
 Collective: maybe_rebalance must be called on every rank at the same step (a Simulation
 callback on a step schedule).
@@ -162,7 +162,7 @@ class Balancer:
         Saved: the slowest rank's work per step (`step_seconds`) times the predicted drop of
         max/mean, over the steps to the end of the run, at most HORIZON checks and at most the
         steps the last re-split's cuts lasted (the load keeps changing). Spent: the last
-        re-split's seconds and those of the first steps after it, plus the compile of the kernels of
+        re-split's seconds and those of its first steps, plus the compile of the kernels of
         block widths this run has not had yet (the last such compile, COMPILE_SECONDS before
         one was measured; a width whose kernels are in numba's disk cache costs less, which
         this does not know). Local (every rank has the same numbers)."""

@@ -88,6 +88,8 @@ class Fluid:
         self.pending_inflow = 0
         self.parity = 0
         self.rheology = rheology  # parlbm.rheology.Rheology or None (constant tau)
+        # the allocated bytes (with a z capacity, more than the block touches): the same choice,
+        # hence the same kernels, for any z cuts
         prefetch = wants_prefetch(self.F.nbytes * sub.grid.size)
         if rheology is None:
             self.relax = ConstantTau(self.layout, tau, self.omp, self.omm, prefetch)

@@ -159,6 +159,20 @@ def wet_cells(run):
     return (flag == 1) | (flag == 2)
 
 
+def z_cut_sets(run, narrow):
+    """Three sets of whole cuts that move the z bounds of `run` (z slabs) within its z
+    capacity: the first block `narrow` planes wide, the last one so, and the equal split."""
+    g, p, cap = run.grid.global_shape, run.grid.dims[2], run.grid.z_capacity
+    n = g[2]
+    rest = np.linspace(narrow, n, p).round().astype(int).tolist()  # the other blocks share the rest
+    low = [0] + rest
+    high = [n - c for c in reversed(low)]  # the mirror image
+    out = [((0, g[0]), (0, g[1]), tuple(c)) for c in (low, high, run.grid.cuts[2])]
+    for c in out:
+        assert all(narrow <= b - a <= cap for a, b in zip(c[2], c[2][1:])), c
+    return out
+
+
 def cycling(sets):
     """A `propose` for Balancer: the cut sets in turn (whole cuts per axis)."""
     state = {"i": 0}
@@ -223,7 +237,7 @@ def test_resplits_change_nothing_in_a_dam_break():
 
 
 @pytest.mark.mpi(min_size=2)
-@pytest.mark.skipif(WORLD.size not in (2, 3), reason="cut sets for 2 and 3 ranks")
+@pytest.mark.skipif(WORLD.size > 4, reason="the 32 z planes of the scene give no z slabs of 8 planes on more than 4 ranks")
 def test_z_resplits_compile_nothing_and_change_nothing():
     """With parallel.balance the "auto" grid is z slabs whose populations are allocated at a
     z capacity (balancer.grid_for): re-splits every 20 steps through three sets of z cuts keep
@@ -238,8 +252,7 @@ def test_z_resplits_compile_nothing_and_change_nothing():
     run = Run(load_scene(path, ["parallel.balance={every=20, threshold=1.000001}"]), WORLD, None, progress=False)
     p = WORLD.size
     assert run.grid.dims == (1, 1, p) and run.grid.z_capacity == min(32, -(-2 * 32 // p))
-    sets = {2: [(0, 6, 32), (0, 26, 32), (0, 16, 32)], 3: [(0, 6, 17, 32), (0, 12, 26, 32), (0, 11, 22, 32)]}[p]
-    sets = [((0, 64), (0, 8), c) for c in sets]
+    sets = z_cut_sets(run, 6)
     kernels = run.fluid.kernels
     bal = Balancer(run, every=20, force=True, propose=cycling(sets), log=False).attach()
     run.run(steps)
@@ -252,7 +265,7 @@ def test_z_resplits_compile_nothing_and_change_nothing():
 
 
 @pytest.mark.mpi(min_size=2)
-@pytest.mark.skipif(WORLD.size not in (2, 3), reason="cut sets for 2 and 3 ranks")
+@pytest.mark.skipif(WORLD.size > 4, reason="the 36 z planes of the scene give no z slabs of 8 planes on more than 4 ranks")
 def test_z_resplits_change_nothing_with_grains_through_a_surface():
     """Spheres and clumps falling through the surface of a Bingham pool (the scene of
     tests/mpi/test_coupling_fs_mpi.py, 36 cells tall here), balanced on z slabs and re-split
@@ -270,8 +283,7 @@ def test_z_resplits_change_nothing_with_grains_through_a_surface():
               progress=False)
     p = WORLD.size
     assert run.grid.dims == (1, 1, p)
-    sets = {2: [(0, 10, 36), (0, 24, 36), (0, 18, 36)], 3: [(0, 8, 20, 36), (0, 14, 26, 36), (0, 12, 24, 36)]}[p]
-    sets = [((0, 36), (0, 12), c) for c in sets]
+    sets = z_cut_sets(run, 8)  # 8 planes: the coupling's ghost range for grains of 3 cells
     bal = Balancer(run, every=25, force=True, propose=cycling(sets), log=False).attach()
     seen = check_ids_every_step(run)
     run.run(steps)
