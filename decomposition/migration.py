@@ -122,13 +122,9 @@ class Migrator:
         got = self._exchange(sends, records.dtype, TAG_MIGRATE)
         return keep, (np.concatenate(got) if got else records[:0])
 
-    def ghosts(self, x, width, pack):
-        """Ghost records received from the neighbours (positions shifted across periodic faces).
-
-        ``x``: positions (N, 3) of my particles; ``pack(rows)`` returns the records of those
-        rows. Rows within ``width`` of my faces go to the neighbour behind each face, edge or
-        corner. Collective.
-        """
+    def _ghost_plan(self, x, width):
+        """(rows, masks): the rows of my particles within ``width`` of a face of my block, and
+        for each of ``self.links`` the mask over those rows of the ones that go to it."""
         lim = np.where(np.asarray(self.grid.dims) > 1, self.min_block, self.length)
         if np.any(width > lim):
             raise ValueError(f"ghost width {width:g} m exceeds a block size {lim.min():g} m: use fewer ranks, "
@@ -136,14 +132,27 @@ class Migrator:
         near = [(x[:, a] < self.lo[a] + width, x[:, a] >= self.hi[a] - width) for a in range(3)]
         anyn = near[0][0] | near[0][1] | near[1][0] | near[1][1] | near[2][0] | near[2][1]
         rows = np.flatnonzero(anyn)
-        rec = pack(rows)
         near = [(lo[rows], hi[rows]) for lo, hi in near]
-        local, sends = [], {}
-        for d, r, shift in self.links:
+        masks = []
+        for d, _, _ in self.links:
             m = np.ones(len(rows), bool)
             for a in range(3):
                 if d[a]:
                     m &= near[a][0] if d[a] < 0 else near[a][1]
+            masks.append(m)
+        return rows, masks
+
+    def ghosts(self, x, width, pack):
+        """Ghost records received from the neighbours (positions shifted across periodic faces).
+
+        ``x``: positions (N, 3) of my particles; ``pack(rows)`` returns the records of those
+        rows. Rows within ``width`` of my faces go to the neighbour behind each face, edge or
+        corner. Collective.
+        """
+        rows, masks = self._ghost_plan(x, width)
+        rec = pack(rows)
+        local, sends = [], {}
+        for (d, r, shift), m in zip(self.links, masks):
             g = rec[m]
             if np.any(shift):
                 g[self.pos] += shift
@@ -160,6 +169,20 @@ class Migrator:
             [np.full(len(g), self.grid.rank, np.int64) for g in local]
             + [np.full(len(g), r, np.int64) for g, r in zip(got, recv_ranks)]) if parts else np.zeros(0, np.int64)
         return np.concatenate(parts) if parts else rec[:0]
+
+    def self_ghosts(self, x, width):
+        """Without neighbours (one rank, periodic axes): the ghosts that :meth:`ghosts` would
+        return, as (rows (g,) of my particles, shifts (g, 3) of their positions), in the same
+        order, without packing records. Local."""
+        if self.peers:
+            raise RuntimeError("self_ghosts is for a rank without neighbours: use ghosts()")
+        rows, masks = self._ghost_plan(x, width)
+        sel = [rows[m] for m in masks]
+        take = np.concatenate(sel) if sel else np.zeros(0, np.int64)
+        shifts = np.concatenate([np.broadcast_to(np.asarray(shift, np.float64), (len(r), 3))
+                                 for (_, _, shift), r in zip(self.links, sel)]) if sel else np.zeros((0, 3))
+        self.ghost_source = np.full(len(take), self.grid.rank, np.int64)
+        return take, shifts
 
     def return_sums(self, owned_ids, owned_rows, owned_terms, ghost_ids, ghost_rows, ghost_terms):
         """Per-particle sums of terms accumulated on the owners and on their ghosts (the

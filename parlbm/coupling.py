@@ -31,7 +31,6 @@ from decomposition.halo import HaloExchange
 from parlbm.flags import FLUID, PARTICLE
 from parlbm.kernels import coupling as kc
 from parlbm.lattice import Q
-from parlbm.particles import quat_matrix
 
 REFILL = {"equilibrium": kc.REFILL_EQUILIBRIUM, "neq": kc.REFILL_NEQ}
 
@@ -81,7 +80,7 @@ class Coupling:
             raise ValueError("the fluid's flag field must be stored x fastest (Fortran order)")
         G = self.G
         self.pid = np.full(G, -1, dtype=np.int32)
-        self.stamp = np.zeros(G, dtype=np.int64)
+        self.stamp = np.zeros(G, dtype=np.int32)  # kernels.coupling.map_cells (int32: half the cache lines)
         self.tcell = np.full(G, -1, dtype=np.int32)  # surface cell index of a particle cell (build_links)
         self.epoch = 0
         self.cells = np.zeros(64, dtype=np.int64)
@@ -96,6 +95,10 @@ class Coupling:
         self._unc = np.zeros(64, dtype=np.int64)
         self._unc_p = np.zeros(64, dtype=np.int64)
         self.n_cov = self.n_unc = 0
+        # the component spheres and their images (components)
+        self._cen, self._crad, self._cpar = np.zeros((16, 3)), np.zeros(16), np.zeros(16, dtype=np.int64)
+        self._img_c, self._img_r, self._img_p = np.zeros((16, 3)), np.zeros(16), np.zeros(16, dtype=np.int64)
+        self._img_o = np.zeros((16, 3))
         self._alloc_links(256)
         self.n_links = 0
         self._surf_prev = None  # the surface cells the links were built from
@@ -151,52 +154,29 @@ class Coupling:
         self.acc_imp = np.zeros((n, 2 * kc.NC), dtype=np.int64)
 
     def components(self, positions, orientations, shape_ids, radii):
-        """World centres (m, 3), radii (m,) and parent index (m,) of the particles' component
-        spheres (lattice units), in particle order then component order."""
+        """The particles' component spheres, and those and their periodic images that meet
+        the ghosted block (kernels.coupling.component_spheres), all in lattice units:
+        ((centres (m, 3), radii (m,), parent index (m,)) in particle order then component
+        order, (shifted centres, radii, parents, offsets from the parent's centre) of the
+        images in component order). Views of scratch arrays kept until the next call."""
         sh = self.shapes
         shape_ids = np.asarray(shape_ids, dtype=np.int64)
-        counts = sh.count[shape_ids]
-        parent = np.repeat(np.arange(len(shape_ids)), counts)
-        first = np.repeat(sh.first[shape_ids], counts)
-        local = np.arange(parent.size) - np.repeat(np.cumsum(counts) - counts, counts)
-        comp = first + local
-        R = np.asarray(radii, dtype=np.float64)[parent]
-        off = sh.off[comp] * R[:, None]
-        rot = quat_matrix(np.asarray(orientations, dtype=np.float64))[parent]
-        centres = np.asarray(positions, dtype=np.float64)[parent] + np.einsum("mab,mb->ma", rot, off)
-        return centres, sh.rad[comp] * R, parent
-
-    def _images(self, centres, rad, parent):
-        """The component spheres and their periodic images whose box meets the ghosted block,
-        shifted by the periodic lengths (the kernel takes shifted centres), in component order:
-        centres, radii, parents and offsets from the parent's centre."""
-        offset = centres - self.px[parent]
-        # wrap each particle's centre into the domain on periodic axes (its components with it)
-        L = self.period
-        shift = np.where(L > 0, -L * np.floor(self.px / np.where(L > 0, L, 1.0)), 0.0)
-        centres = centres + shift[parent]
-        lo = self.lo
-        hi = self.lo + self.dims
-        shifts = []
-        for a in range(3):
-            L = self.period[a]
-            shifts.append((0.0, -L, L) if L > 0 else (0.0,))
-        out_c, out_r, out_p, out_i, out_o = [], [], [], [], []
-        idx = np.arange(len(rad))
-        for sx in shifts[0]:
-            for sy in shifts[1]:
-                for sz in shifts[2]:
-                    c = centres + np.array([sx, sy, sz])
-                    meet = np.all((c + rad[:, None] > lo) & (c - rad[:, None] < hi), axis=1)
-                    out_c.append(c[meet])
-                    out_r.append(rad[meet])
-                    out_p.append(parent[meet])
-                    out_i.append(idx[meet])
-                    out_o.append(offset[meet])
-        c = np.concatenate(out_c)
-        order = np.argsort(np.concatenate(out_i), kind="stable")
-        return (np.ascontiguousarray(c[order]), np.concatenate(out_r)[order],
-                np.concatenate(out_p)[order].astype(np.int64), np.ascontiguousarray(np.concatenate(out_o)[order]))
+        m = int(sh.count[shape_ids].sum())
+        self._cen = self._grow(self._cen, m)
+        self._crad = self._grow(self._crad, m)
+        self._cpar = self._grow(self._cpar, m)
+        k = 27 * m
+        self._img_c = self._grow(self._img_c, k)
+        self._img_r = self._grow(self._img_r, k)
+        self._img_p = self._grow(self._img_p, k)
+        self._img_o = self._grow(self._img_o, k)
+        m, k = kc.component_spheres(
+            np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 3),
+            np.ascontiguousarray(orientations, dtype=np.float64).reshape(-1, 4), shape_ids,
+            np.ascontiguousarray(radii, dtype=np.float64), sh.count, sh.first, sh.off, sh.rad, self.period,
+            self.lo, self.dims, self._cen, self._crad, self._cpar, self._img_c, self._img_r, self._img_p, self._img_o)
+        return ((self._cen[:m], self._crad[:m], self._cpar[:m]),
+                (self._img_c[:k], self._img_r[:k], self._img_p[:k], self._img_o[:k]))
 
     @staticmethod
     def _renumber(old_ids, new_ids):
@@ -236,9 +216,7 @@ class Coupling:
         self.pw = np.ascontiguousarray(omegas, dtype=np.float64).reshape(n, 3)
         prev_ids = self.ids
         self.ids = None if particle_ids is None else np.asarray(particle_ids, dtype=np.int64)
-        centres, rad, parent = self.components(positions, orientations, shape_ids, radii)
-        self.comp = (centres, rad, parent)
-        cx, cr, cp, co = self._images(centres, rad, parent)
+        self.comp, (cx, cr, cp, co) = self.components(positions, orientations, shape_ids, radii)
         bound = int(np.sum((np.floor(2.0 * cr) + 2.0) ** 3)) + 1
         self._new = self._grow(self._new, bound)
         self.surf = self._grow(self.surf, bound)
@@ -250,6 +228,9 @@ class Coupling:
         self._unc = self._grow(self._unc, self.n_cells + 1)
         self._unc_p = self._grow(self._unc_p, self.n_cells + 1)
         self.epoch += 1
+        if self.epoch >= 2 ** 31 - 1:  # the stamps' range: no cell holds the new epoch or its negative
+            self.stamp[:] = 0
+            self.epoch = 1
         n_new, self.n_surf, n_cov, n_unc = kc.map_cells(
             cx, cr, cp, co, self.lo, self.dims, self.flag_flat, self.pid, self.stamp, self.epoch, self.cells,
             self.n_cells, self._new, self.surf, self.surf_ijk, self.surf_r, self._cov, self._cov_p, self._unc,

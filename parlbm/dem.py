@@ -215,9 +215,11 @@ class Granular:
         elif leaving.any():
             raise RuntimeError("a particle's owner is another rank but this rank has no neighbours")
         s.ng = 0
-        if self.mig.links:
+        if self.mig.peers:
             g = self.mig.ghosts(s.x[:s.n], self.width, lambda rows: s.records(rows, s.ghost_dtype))
             s.set_ghosts(g)
+        elif self.mig.links:  # periodic images on this rank alone: the same rows, no records
+            s.copy_ghosts(*self.mig.self_ghosts(s.x[:s.n], self.width))
         self.timers["communication"] += _time.perf_counter() - t0
 
     def _remove_outside(self):

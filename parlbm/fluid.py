@@ -29,6 +29,10 @@ def relaxation_rates(tau: float, collision: str, magic: float = TRT_MAGIC) -> tu
     return omp, 1.0 / tau_m
 
 
+VECTOR_BYTES = 32
+"""The generated kernels' vector width in bytes of one population (AVX2 on the 2-core VM:
+runs of a multiple of 4 fp64 cells take the vector loop only; Fluid._use_runs)."""
+
 NO_WRAP = np.zeros(4, dtype=np.int64)
 """The kernels' `wrap` argument that writes no periodic images (codegen.wrap_lines: the axes
 with images, then the block's ghosted z planes)."""
@@ -44,6 +48,10 @@ class ConstantTau:
         self.tau_field = np.full(1, tau)  # a placeholder the free-surface kernels accept
         self.params = np.zeros(1)
         self.clipped = np.zeros(1, dtype=np.int64)
+
+    # the kernel reads the source copy only and writes the other: a cell may be updated twice
+    # (kernels.boundary.vector_runs)
+    pure = True
 
     def collide(self, parity, F, run_start, run_len, run_chunk, g, wrap=NO_WRAP):
         self.kernels[parity](F, run_start, run_len, run_chunk, wrap, self.omp, self.omm, *g)
@@ -110,10 +118,9 @@ class Fluid:
 
     def rebuild(self):
         """Recompute fluid runs and boundary links from the flag field. Local."""
-        self.run_start, self.run_len = boundaries.fluid_runs(self.flag)
-        self.run_chunk = boundaries.run_chunks(self.run_len)
+        start, length = boundaries.fluid_runs(self.flag)
+        self._use_runs(start, length, int(length.sum()))
         self.links = boundaries.Links(self.flag, self.bid, self.table)
-        self.fluid_cells = int(self.run_len.sum())
 
     def rebuild_runs(self):
         """Recompute the fluid runs from the flag field, keeping the links: after particle
@@ -125,15 +132,34 @@ class Fluid:
         if getattr(self, "_run_buf", None) is None or self._run_buf[0].size < cap:
             self._run_buf = (np.zeros(cap, np.int64), np.zeros(cap, np.int64))
         n, cells = kb.flag_runs(self.flag, boundaries.FLUID, *self._run_buf)
-        self.run_start, self.run_len = self._run_buf[0][:n].copy(), self._run_buf[1][:n].copy()
-        self.run_chunk = boundaries.run_chunks(self.run_len)
-        self.fluid_cells = int(cells)
+        self._use_runs(self._run_buf[0][:n], self._run_buf[1][:n], int(cells), copy=True)
 
     def set_runs(self, run_start, run_len, fluid_cells):
         """Take the runs of cells the stream-collide kernels update (flat start index and
         length) from a phase that changes the flags every step (the free surface). Local."""
-        self.run_start, self.run_len = run_start, run_len
-        self.run_chunk = boundaries.run_chunks(run_len)
+        self._use_runs(run_start, run_len, fluid_cells)
+
+    def _use_runs(self, run_start, run_len, fluid_cells, copy=False):
+        """The runs the kernels take (run_start, run_len, run_chunk) from the runs of fluid
+        cells: with a kernel that may update a cell twice (ConstantTau.pure), a run whose
+        length is not a multiple of VECTOR_BYTES of populations ends with an overlapping
+        piece of that many cells (kernels.boundary.vector_runs): the generated kernels'
+        scalar remainder loop costs about twice a vector cell (2-core VM, 64^3: runs of 4k
+        cells 27 ns a cell on one thread, of 4k + 2 or 4k + 3 cells ~45 ns). `copy`: the
+        caller reuses its arrays (else they are kept as they are). Local."""
+        n = len(run_len)
+        if self.relax.pure:
+            buf = getattr(self, "_vec_buf", None)
+            if buf is None or buf[0].size < 2 * n:
+                buf = self._vec_buf = (np.zeros(max(2 * n, 16), np.int64), np.zeros(max(2 * n, 16), np.int64))
+            width = max(1, VECTOR_BYTES // self.dtype.itemsize)
+            m = kb.vector_runs(run_start, run_len, n, width, *buf)
+            self.run_start, self.run_len = buf[0][:m], buf[1][:m]
+        elif copy:
+            self.run_start, self.run_len = run_start.copy(), run_len.copy()
+        else:
+            self.run_start, self.run_len = run_start, run_len
+        self.run_chunk = boundaries.run_chunks(self.run_len)
         self.fluid_cells = int(fluid_cells)
 
     def copy(self, p):

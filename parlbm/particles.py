@@ -251,6 +251,18 @@ class ParticleStore:
         self._put(self.n, arrivals)
         self.n += len(arrivals)
 
+    def copy_ghosts(self, rows, shift):
+        """Ghost rows n..n+len(rows)-1 as copies of owned rows ``rows`` (their ghost fields),
+        positions shifted by ``shift`` (len(rows), 3): periodic images on one rank, the rows
+        set_ghosts would get from the records of Migrator.ghosts."""
+        k = len(rows)
+        self.reserve(self.n + k)
+        for f in GHOST_FIELDS:
+            a = getattr(self, f)
+            a[self.n:self.n + k] = a[rows]
+        self.x[self.n:self.n + k] += shift
+        self.ng = k
+
     def set_ghosts(self, rec):
         """Ghost rows n..n+len(rec)-1 from ghost records."""
         self.reserve(self.n + len(rec))

@@ -437,6 +437,8 @@ class LocalTau:
     (kernels.codegen_rheology). The fluid calls it where a constant tau would be used
     (parlbm.fluid.ConstantTau has the same methods)."""
 
+    pure = False  # the kernels update the cells' tau and clipped counts: each cell once
+
     def __init__(self, shape, lay, rheology: Rheology, prefetch: bool):
         """`shape`: the ghosted block; `lay`: its kernel layout (codegen.layout)."""
         from parlbm.kernels.codegen_rheology import rheology_kernels

@@ -84,8 +84,11 @@ def test_cheap_rebuild_gives_the_full_rebuild():
         fl.links = links
     fl.flag[fl.flag == PARTICLE] = FLUID
     fl.rebuild_runs()
+    # the kernels' runs (kernels.boundary.vector_runs) cover the fluid runs' cells, those alone
     s, n = boundaries.fluid_runs(fl.flag)
-    assert np.array_equal(s, fl.run_start) and np.array_equal(n, fl.run_len)
+    cells = lambda s, n: np.unique(np.concatenate([np.arange(a, a + b) for a, b in zip(s, n)]))  # noqa: E731
+    assert np.array_equal(cells(s, n), cells(fl.run_start, fl.run_len))
+    assert fl.fluid_cells == int(n.sum())
 
 
 def test_particle_cells_leave_the_fluid_and_the_wall_forces_alone():

@@ -155,6 +155,48 @@ def test_prefetching_kernels_give_the_same_bits(rheology):
     assert np.array_equal(out[0], out[1])
 
 
+def test_vector_runs_cover_the_same_cells_and_give_the_same_bits():
+    """kernels.boundary.vector_runs ends a run of a length not a multiple of the vector width
+    with an overlapping piece of that width: the pieces cover each run's cells and no other,
+    each is a multiple of the width or a whole run no longer than it, and the constant-tau
+    kernel writes the same bits over them as over the runs (with periodic images: wrap)."""
+    from parlbm.boundaries import run_chunks
+    from parlbm.kernels import codegen
+    from parlbm.kernels.boundary import vector_runs
+    from parlbm.kernels.codegen import stream_collide_kernels
+
+    shape = (40, 9, 8)
+    G = int(np.prod(shape))
+    rng = np.random.default_rng(5)
+    F = 1.0 / 19 + 1e-3 * rng.standard_normal(2 * 19 * G)
+    starts, lens = [], []
+    for k in range(1, 7):
+        for j in range(1, 8):
+            row = shape[0] * (j + shape[1] * k)
+            a = 1 + (j + 2 * k) % 19  # runs of 1 to 19 cells, then the rest of the row
+            starts += [row + 1, row + 2 + a]
+            lens += [a, shape[0] - 4 - a]
+    run_start, run_len = np.array(starts, dtype=np.int64), np.array(lens, dtype=np.int64)
+    width = 4
+    out_s, out_l = np.zeros(2 * len(lens), np.int64), np.zeros(2 * len(lens), np.int64)
+    m = vector_runs(run_start, run_len, len(lens), width, out_s, out_l)
+    out_s, out_l = out_s[:m], out_l[:m]
+    assert m > len(lens)
+    assert np.all((out_l % width == 0) | (out_l <= width))
+    cover = lambda s, l: np.unique(np.concatenate([np.arange(a, a + b) for a, b in zip(s, l)]))  # noqa: E731
+    assert np.array_equal(cover(out_s, out_l), cover(run_start, run_len))
+    assert int(out_l.sum()) > int(run_len.sum())  # overlaps
+    k = stream_collide_kernels(codegen.layout(shape), False)[0]
+    res = []
+    for s, l in ((run_start, run_len), (out_s, out_l)):
+        Fp = F.copy()
+        k(Fp, s, l, run_chunks(l, 4), np.array([1, 1, 0, shape[2]], np.int64), 1.0 / 0.8, 1.0 / 0.6, 0.0, 0.0,
+          -1e-5)
+        res.append(Fp)
+    assert not np.array_equal(res[0], F)
+    assert np.array_equal(res[0], res[1])
+
+
 @pytest.mark.parametrize("rheology", [None, "bingham"])
 def test_kernel_periodic_images_equal_the_halo_copies(rheology):
     """A fluid-only run on one block lets the stream-collide kernels write the periodic images

@@ -151,6 +151,31 @@ def chunk_runs(run_len, nchunks, out):
 
 
 @numba.njit(cache=True)
+def vector_runs(run_start, run_len, n, width, out_start, out_len):
+    """The runs[:n] for a stream-collide kernel that is a pure function of its source copy
+    (it may update a cell twice): a run longer than `width` cells whose length is not a
+    multiple of it becomes its first width * (len // width) cells and its last `width` cells
+    (overlapping), so that the kernel's vector loop (width cells a step) takes all of them and
+    its scalar remainder loop none. Writes out_start, out_len (capacity 2 n); returns their
+    count. A cell updated twice gets the same bits both times."""
+    m = 0
+    for r in range(n):
+        s = run_start[r]
+        ln = run_len[r]
+        if ln > width and ln % width != 0:
+            out_start[m] = s
+            out_len[m] = ln - ln % width
+            out_start[m + 1] = s + ln - width
+            out_len[m + 1] = width
+            m += 2
+        else:
+            out_start[m] = s
+            out_len[m] = ln
+            m += 1
+    return m
+
+
+@numba.njit(cache=True)
 def flag_runs(flag, value, run_start, run_len):
     """Runs of consecutive `value` cells along x in the interior of the ghosted flag field
     (3-D, x fastest): flat start index and length, ordered by (k, j, i); the arrays of

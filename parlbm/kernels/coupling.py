@@ -60,6 +60,81 @@ def _surface_velocity(p, bx, by, bz, px, pv, pw, period):
 
 
 @numba.njit(cache=True)
+def component_spheres(px, quat, shape_ids, radii, count, first, off, rad, period, lo, dims, cen, crad, cpar,
+                      out_c, out_r, out_p, out_o):
+    """The component spheres of the particles (rows of px (n, 3) centres, quat (n, 4) unit
+    quaternions (w, x, y, z), shape_ids (n,) into the ShapeTable arrays count, first, off
+    (unit offsets) and rad (unit radii), radii (n,) the particles' scales), all in lattice
+    units: cen (m, 3) world centres, crad (m,), cpar (m,) parent rows, in particle order then
+    component order. Then those and their periodic images (shifts 0, -L, +L on each axis with
+    period L > 0, after wrapping the parent's centre into [0, L)) whose box meets the ghosted
+    block [lo, lo + dims): out_c (shifted centres), out_r, out_p, out_o (offset from the
+    parent's centre), in component order then shift order. Capacities: m and 27 m.
+    Returns (m, images)."""
+    m = 0
+    for p in range(px.shape[0]):
+        s = shape_ids[p]
+        w, x, y, z = quat[p, 0], quat[p, 1], quat[p, 2], quat[p, 3]
+        r00 = 1 - 2 * (y * y + z * z)
+        r01 = 2 * (x * y - w * z)
+        r02 = 2 * (x * z + w * y)
+        r10 = 2 * (x * y + w * z)
+        r11 = 1 - 2 * (x * x + z * z)
+        r12 = 2 * (y * z - w * x)
+        r20 = 2 * (x * z - w * y)
+        r21 = 2 * (y * z + w * x)
+        r22 = 1 - 2 * (x * x + y * y)
+        R = radii[p]
+        for k in range(count[s]):
+            c = first[s] + k
+            ox = off[c, 0] * R
+            oy = off[c, 1] * R
+            oz = off[c, 2] * R
+            cen[m, 0] = px[p, 0] + (r00 * ox + r01 * oy + r02 * oz)
+            cen[m, 1] = px[p, 1] + (r10 * ox + r11 * oy + r12 * oz)
+            cen[m, 2] = px[p, 2] + (r20 * ox + r21 * oy + r22 * oz)
+            crad[m] = rad[c] * R
+            cpar[m] = p
+            m += 1
+    sh = np.zeros((3, 3))
+    ns = np.ones(3, np.int64)
+    for a in range(3):
+        if period[a] > 0.0:
+            sh[a, 1] = -period[a]
+            sh[a, 2] = period[a]
+            ns[a] = 3
+    wc = np.empty(3)
+    n = 0
+    for i in range(m):
+        p = cpar[i]
+        r = crad[i]
+        for a in range(3):
+            L = period[a]
+            wc[a] = cen[i, a] + (-L * math.floor(px[p, a] / L) if L > 0.0 else 0.0)
+        for a0 in range(ns[0]):
+            cx = wc[0] + sh[0, a0]
+            if not (cx + r > lo[0] and cx - r < lo[0] + dims[0]):
+                continue
+            for a1 in range(ns[1]):
+                cy = wc[1] + sh[1, a1]
+                if not (cy + r > lo[1] and cy - r < lo[1] + dims[1]):
+                    continue
+                for a2 in range(ns[2]):
+                    cz = wc[2] + sh[2, a2]
+                    if not (cz + r > lo[2] and cz - r < lo[2] + dims[2]):
+                        continue
+                    out_c[n, 0] = cx
+                    out_c[n, 1] = cy
+                    out_c[n, 2] = cz
+                    out_r[n] = r
+                    out_p[n] = p
+                    for a in range(3):
+                        out_o[n, a] = cen[i, a] - px[p, a]
+                    n += 1
+    return m, n
+
+
+@numba.njit(cache=True)
 def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_old,
               new_cells, surf_cells, surf_ijk, surf_r, cov_cells, cov_p, unc_cells, unc_p, fs, cov_f):
     """Mark the cells of the ghosted block whose centre lies strictly inside a component sphere.
@@ -69,7 +144,7 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
     index, co (m, 3) the component's offset from its particle's centre, lo (3,) global index of
     local cell 0, shape (3,) ghosted shape, old_cells[:n_old]
     (the particle cells of the previous map). Writes: flag (flat uint8), pid (flat: particle
-    index of each particle cell, -1 elsewhere), stamp (flat int64: epoch for the cells of this
+    index of each particle cell, -1 elsewhere), stamp (flat int32: epoch for the cells of this
     map, -epoch for the cells it uncovered), new_cells (the particle cells now, in component
     order then k, j, i), surf_cells (those of them that may have a neighbour outside the
     particle: centre at least r - sqrt 2 from the centre of the component that took the
@@ -479,10 +554,15 @@ def _fill_span(F, base, G, shape, link_x, link_q, link_t, l0, l1, cells, cell_r,
     src = np.empty(19, np.uint64)
     dst = np.empty(19, np.uint64)
     w6 = np.empty(19)
+    w2r = np.empty(19)  # the reference pressure's part of a link (_link_force)
+    cf = np.empty((19, 3))  # c_q as floats (no conversion per link)
     for k in range(19):
         src[k] = np.uint64(base + _OPP[k] * G)
         dst[k] = np.uint64(base + k * G - (_C[k, 0] + _C[k, 1] * sy + _C[k, 2] * sz))
         w6[k] = 6.0 * _W[k] * rho_w
+        w2r[k] = 2.0 * _W[k] * rho_ref
+        for a in range(3):
+            cf[k, a] = _C[k, a]
     for l in range(l0, l1 + 1):
         first = True
         q = np.int64(0)
@@ -531,16 +611,19 @@ def _fill_span(F, base, G, shape, link_x, link_q, link_t, l0, l1, cells, cell_r,
         elif gp < 0:
             continue
         # the link midpoint: r = R - c_q / 2, u_b = v + omega x r = U - omega x c_q / 2
-        hx = 0.5 * _C[q, 0]
-        hy = 0.5 * _C[q, 1]
-        hz = 0.5 * _C[q, 2]
+        cx = cf[q, 0]
+        cy = cf[q, 1]
+        cz = cf[q, 2]
+        hx = 0.5 * cx
+        hy = 0.5 * cy
+        hz = 0.5 * cz
         rx = Rx - hx
         ry = Ry - hy
         rz = Rz - hz
         ux = Ux - (wy * hz - wz * hy)
         uy = Uy - (wz * hx - wx * hz)
         uz = Uz - (wx * hy - wy * hx)
-        cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
+        cu = cx * ux + cy * uy + cz * uz
         xu = np.uint64(gx)
         fin = F[src[q] + xu]
         fout = fin + w6[q] * cu
@@ -549,7 +632,16 @@ def _fill_span(F, base, G, shape, link_x, link_q, link_t, l0, l1, cells, cell_r,
         if gf == INTERFACE:
             d = d * fs_phi[gx]
         sd += d
-        fx, fy, fz = _link_force(q, fin, fout, ux, uy, uz, galilean, rho_ref)
+        # _link_force with c_qb = -c_q
+        sl = fin + fout - w2r[q]
+        fx = -(sl * cx)
+        fy = -(sl * cy)
+        fz = -(sl * cz)
+        if galilean:
+            dl = fin - fout
+            fx -= dl * ux
+            fy -= dl * uy
+            fz -= dl * uz
         sfx += fx
         sfy += fy
         sfz += fz
