@@ -244,11 +244,14 @@ def _coupled_scene(fraction: float, precision: str):
 
 
 COUPLED_ROUNDS = 5  # a coupled case and the fluid alone alternate in rounds of steps / 5 steps
+COUPLED_WARMUP = 200  # steps before the timing: the grains move, their links are rebuilt at most steps
+COUPLED_STEPS = 200  # the fewest timed steps of a coupled case (rounds of 40 steps)
 
 
 def time_coupled(case: str, precision: str, steps: int) -> dict:
     """Seconds per step of a coupled run (case coupled10, coupled30: 10% and 30% solids) and of
-    the fluid alone on the same lattice (coupled0), one rank, after a warm-up of 10 steps,
+    the fluid alone on the same lattice (coupled0), one rank, after a warm-up of
+    COUPLED_WARMUP steps (the grains settle and their cells change at most steps),
     with the time of each piece of the step (where the time goes: mapping, links, force sums
     and lubrication, DEM). A coupled case also runs the fluid alone, in alternating rounds
     (COUPLED_ROUNDS), and gives `vs_fluid_step`: the median over the rounds of the ratio of
@@ -260,11 +263,11 @@ def time_coupled(case: str, precision: str, steps: int) -> dict:
 
     frac = int(case[len("coupled"):]) / 100
     run = Run(_coupled_scene(frac, precision), MPI.COMM_SELF, None, progress=False)
-    run.run(10)
+    run.run(COUPLED_WARMUP)
     ref = None
     if frac > 0:
         ref = Run(_coupled_scene(0.0, precision), MPI.COMM_SELF, None, progress=False)
-        ref.run(10)
+        ref.run(COUPLED_WARMUP)
     per = max(steps // COUPLED_ROUNDS, 4)
     steps = per * COUPLED_ROUNDS
     before = run.step_seconds()
@@ -421,7 +424,7 @@ def main_bench(args) -> int:
             continue
         if case.startswith("coupled"):
             numba.set_num_threads(th)
-            r = time_coupled(case, prec, max(steps, 20))
+            r = time_coupled(case, prec, 4 if args.quick else max(steps, COUPLED_STEPS))
         elif ranks == 1:
             numba.set_num_threads(th)
             r = time_case(case, size, prec, steps)
