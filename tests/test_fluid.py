@@ -114,6 +114,24 @@ def test_hydrostatic_column():
     assert np.abs(u).max() < 1e-6  # lattice units: at rest
 
 
+def random_populations(G, seed):
+    """Both population copies of G cells near rest, perturbed."""
+    return 1.0 / 19 + 1e-3 * np.random.default_rng(seed).standard_normal(2 * 19 * G)
+
+
+def two_runs_per_row(shape, runs):
+    """(run_start, run_len) of two runs in each interior row (j, k) of a ghosted block of
+    `shape`: runs(j, k) gives their (first i, length)."""
+    starts, lens = [], []
+    for k in range(1, shape[2] - 1):
+        for j in range(1, shape[1] - 1):
+            row = shape[0] * (j + shape[1] * k)
+            for i, n in runs(j, k):
+                starts.append(row + i)
+                lens.append(n)
+    return np.array(starts, dtype=np.int64), np.array(lens, dtype=np.int64)
+
+
 @pytest.mark.parametrize("rheology", [None, "bingham"])
 def test_prefetching_kernels_give_the_same_bits(rheology):
     """The stream-collide kernels with the next-run prefetch (blocks beyond the last-level
@@ -127,15 +145,9 @@ def test_prefetching_kernels_give_the_same_bits(rheology):
 
     shape = (40, 9, 8)
     G = int(np.prod(shape))
-    rng = np.random.default_rng(3)
-    F = 1.0 / 19 + 1e-3 * rng.standard_normal(2 * 19 * G)
-    starts, lens = [], []
-    for k in range(1, 7):
-        for j in range(1, 8):
-            row = shape[0] * (j + shape[1] * k)
-            starts += [row + 1, row + 20]  # two runs per row, 12 cells apart
-            lens += [7, 1 + (j + k) % 18]
-    run_start, run_len = np.array(starts, dtype=np.int64), np.array(lens, dtype=np.int64)
+    F = random_populations(G, 3)
+    # two runs per row, 12 cells apart
+    run_start, run_len = two_runs_per_row(shape, lambda j, k: ((1, 7), (20, 1 + (j + k) % 18)))
     chunk = run_chunks(run_len, 4)
     out = []
     for prefetch in (False, True):
@@ -167,21 +179,15 @@ def test_vector_runs_cover_the_same_cells_and_give_the_same_bits():
 
     shape = (40, 9, 8)
     G = int(np.prod(shape))
-    rng = np.random.default_rng(5)
-    F = 1.0 / 19 + 1e-3 * rng.standard_normal(2 * 19 * G)
-    starts, lens = [], []
-    for k in range(1, 7):
-        for j in range(1, 8):
-            row = shape[0] * (j + shape[1] * k)
-            a = 1 + (j + 2 * k) % 19  # runs of 1 to 19 cells, then the rest of the row
-            starts += [row + 1, row + 2 + a]
-            lens += [a, shape[0] - 4 - a]
-    run_start, run_len = np.array(starts, dtype=np.int64), np.array(lens, dtype=np.int64)
+    F = random_populations(G, 5)
+    # runs of 1 to 19 cells, then the rest of the row
+    run_start, run_len = two_runs_per_row(
+        shape, lambda j, k: ((1, 1 + (j + 2 * k) % 19), (3 + (j + 2 * k) % 19, shape[0] - 5 - (j + 2 * k) % 19)))
     width = 4
-    out_s, out_l = np.zeros(2 * len(lens), np.int64), np.zeros(2 * len(lens), np.int64)
-    m = vector_runs(run_start, run_len, len(lens), width, out_s, out_l)
+    out_s, out_l = np.zeros(2 * len(run_len), np.int64), np.zeros(2 * len(run_len), np.int64)
+    m = vector_runs(run_start, run_len, len(run_len), width, out_s, out_l)
     out_s, out_l = out_s[:m], out_l[:m]
-    assert m > len(lens)
+    assert m > len(run_len)
     assert np.all((out_l % width == 0) | (out_l <= width))
     cover = lambda s, l: np.unique(np.concatenate([np.arange(a, a + b) for a, b in zip(s, l)]))  # noqa: E731
     assert np.array_equal(cover(out_s, out_l), cover(run_start, run_len))
