@@ -101,6 +101,7 @@ class Coupling:
         self._img_o = np.zeros((16, 3))
         self._alloc_links(256)
         self.n_links = 0
+        self.links_built = self.links_remapped = 0  # maps that built the links, that re-pointed them
         self._surf_prev = None  # the surface cells the links were built from
         # refill densities: a scalar ghosted field (x fastest, as F) with its halo
         nx, ny, nz = (int(v) for v in self.dims)
@@ -231,7 +232,7 @@ class Coupling:
         if self.epoch >= 2 ** 31 - 1:  # the stamps' range: no cell holds the new epoch or its negative
             self.stamp[:] = 0
             self.epoch = 1
-        n_new, self.n_surf, n_cov, n_unc = kc.map_cells(
+        n_new, self.n_surf, n_cov, n_unc, n_own = kc.map_cells(
             cx, cr, cp, co, self.lo, self.dims, self.flag_flat, self.pid, self.stamp, self.epoch, self.cells,
             self.n_cells, self._new, self.surf, self.surf_ijk, self.surf_r, self._cov, self._cov_p, self._unc,
             self._unc_p, self.fs, self._cov_f)
@@ -267,13 +268,22 @@ class Coupling:
         with np.errstate(invalid="ignore"):  # NaN in a run blowing up (the stability check stops it)
             self.book_cells_fixed += int(np.rint(self.unc_mass[:n_unc] * scale).astype(np.int64).sum()) - \
                 int(np.rint(self.cov_mass[:n_cov] * scale).astype(np.int64).sum())
-        # links: the same as the last map's when no cell changed and the surface cells are the
-        # same list (a link is a fluid cell, a direction and an index into that list)
-        same = (n_cov + n_unc == 0 and self._surf_prev is not None and self._surf_prev.size == self.n_surf
-                and np.array_equal(self._surf_prev, self.surf[:self.n_surf]))
-        if not same:
+        # links: a link is a fluid cell, a direction and an index into the surface cells. When
+        # no cell changed its flag or particle, they are the last map's links, re-pointed at
+        # this map's surface cells where that list changed (kernels.coupling.remap_links);
+        # else they are built again
+        kept = n_cov + n_unc + n_own == 0 and self._surf_prev is not None
+        if kept and not (self._surf_prev.size == self.n_surf and np.array_equal(self._surf_prev, self.surf[:self.n_surf])):
+            kept = kc.remap_links(self.link_x, self.link_q, self.link_t, self.n_links, self.miss_t, self.miss_q,
+                                  self.n_miss, self._surf_prev, self.surf, self.n_surf, self.tcell, self.dims)
+            self.links_remapped += int(kept)
+        if not kept:
             self.n_links = self._build_links()
+            self.links_built += 1
+        if self._surf_prev is None or self._surf_prev.size != self.n_surf or not kept:
             self._surf_prev = self.surf[:self.n_surf].copy()
+        else:
+            self._surf_prev[:] = self.surf[:self.n_surf]
         return n_cov + n_unc > 0
 
     def _alloc_links(self, cap, mcap=64, xcap=64):

@@ -124,3 +124,49 @@ def test_particle_cells_leave_the_fluid_and_the_wall_forces_alone():
         expect[fl.links.bid[l]] += m_ * C[OPPOSITE[q[l]]]
     assert np.allclose(forces, expect, rtol=1e-13, atol=1e-15)
     assert not np.allclose(forces[7], forces0[7])
+
+
+def _link_groups(cp):
+    """The moving links as {(fluid cell, particle): [(q, surface cell), ...] in link order}
+    and the missing faces as a sorted list of (surface cell, q): flat cell indices, so that
+    links built from two lists of surface cells compare."""
+    from parlbm.kernels.coupling import FIRST, QMASK
+
+    n = cp.n_links
+    x, q, t = cp.link_x[:n], cp.link_q[:n].astype(np.int64), cp.link_t[:n]
+    groups, key = {}, None
+    for l in range(n):
+        y = int(cp.surf[t[l]])
+        if q[l] >= FIRST:
+            key = (int(x[l]), int(cp.pid[y]))
+            assert key not in groups  # a group is one run of links
+            groups[key] = []
+        assert key == (int(x[l]), int(cp.pid[y]))
+        groups[key].append((int(q[l] & QMASK), y))
+    missing = sorted((int(cp.surf[a]), int(b)) for a, b in zip(cp.miss_t[:cp.n_miss], cp.miss_q[:cp.n_miss]))
+    return groups, missing
+
+
+def test_remapped_links_are_the_built_links():
+    """When no cell changed its flag or particle, the map re-points the last links at its new
+    list of surface cells (kernels.coupling.remap_links) instead of building them again: the
+    same links in the same groups (fluid cell, particle; directions in order) and the same
+    missing faces as a build from that list, in a 30% suspension of settling spheres (each
+    step that re-pointed them compared)."""
+    from parlbm.bench import _coupled_scene
+    from parlbm.runner import Run
+
+    run = Run(_coupled_scene(0.3, "float64"), MPI.COMM_SELF, None, progress=False)
+    cp = next(ph for ph in run.phases if ph.name == "coupling").cp
+    run.run(120)  # the grains start to settle: they move within their cells
+    compared = 0
+    for _ in range(12):
+        r0 = cp.links_remapped
+        run.run(1)
+        if cp.links_remapped == r0:
+            continue
+        got = _link_groups(cp)
+        cp.n_links = cp._build_links()
+        assert _link_groups(cp) == got
+        compared += 1
+    assert compared >= 2

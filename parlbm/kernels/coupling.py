@@ -153,7 +153,8 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
     component belongs to: no wrap needed), cov_cells/cov_p (cells
     that were FLUID, now PARTICLE, and their particle), unc_cells/unc_p (cells of the
     previous map no sphere covers now, now FLUID, and the particle that left them). Returns
-    (n_new, n_surf, n_cov, n_unc).
+    (n_new, n_surf, n_cov, n_unc, n_own), n_own the particle cells whose particle index
+    changed.
 
     Only FLUID and PARTICLE cells are taken (walls, obstacles and, for now, free-surface
     interface and gas cells are left alone). A cell inside two components keeps the first
@@ -165,6 +166,7 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
     n_new = 0
     n_surf = 0
     n_cov = 0
+    n_own = 0
     for c in range(cx.shape[0]):
         r = cr[c]
         r2 = r * r
@@ -211,6 +213,8 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
                         cov_f[n_cov] = f
                         n_cov += 1
                         flag[x] = PARTICLE
+                    elif pid[x] != p:
+                        n_own += 1
                     pid[x] = p
     n_unc = 0
     for t in range(n_old):
@@ -222,7 +226,7 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
             pid[x] = -1
             flag[x] = FLUID
             stamp[x] = -epoch
-    return n_new, n_surf, n_cov, n_unc
+    return n_new, n_surf, n_cov, n_unc, n_own
 
 
 FIRST = 32  # added to link_q on the first link of a group (build_links)
@@ -344,6 +348,38 @@ def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link
                 break
             p = nxt
     return m, nm, nxc
+
+
+@numba.njit(cache=True)
+def remap_links(link_x, link_q, link_t, n_links, miss_t, miss_q, n_miss, old_cells, cells, n_cells, tcell, shape):
+    """Re-point the links and missing faces of build_links at a new list of surface cells
+    when no cell changed its flag or particle since the build (map_cells: no covered,
+    uncovered or re-owned cell), only the list: a particle moved within its cells, and cells
+    crossed the depth that makes them surface cells. A link's particle cell y = x - c_q and
+    a missing face's cell old_cells[t] are the same cells; their index into the new list
+    `cells` comes from tcell (written here: tcell[cells[t]] = t). The links' order and groups
+    stay; the fixed-point sums of fill_and_force do not depend on the order of the groups.
+    Returns False, leaving the arrays to a full build_links, when a cell is not in the new
+    list (a missing face's cell that became deep)."""
+    nx, ny = shape[0], shape[1]
+    off = np.empty(19, np.int64)
+    for q in range(19):
+        off[q] = _C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny
+    for t in range(n_cells):
+        tcell[cells[t]] = t
+    for l in range(n_links):
+        y = link_x[l] - off[np.int64(link_q[l]) & QMASK]
+        t = tcell[y]
+        if t < 0 or t >= n_cells or cells[t] != y:
+            return False
+        link_t[l] = t
+    for l in range(n_miss):
+        y = old_cells[miss_t[l]]
+        t = tcell[y]
+        if t < 0 or t >= n_cells or cells[t] != y:
+            return False
+        miss_t[l] = t
+    return True
 
 
 @numba.njit(cache=True)
