@@ -30,6 +30,7 @@ import numpy as np
 from decomposition.halo import HaloExchange
 from parlbm.flags import FLUID, PARTICLE
 from parlbm.kernels import coupling as kc
+from parlbm.kernels import dem as kd
 from parlbm.lattice import Q
 
 REFILL = {"equilibrium": kc.REFILL_EQUILIBRIUM, "neq": kc.REFILL_NEQ}
@@ -97,12 +98,14 @@ class Coupling:
         self.n_cov = self.n_unc = 0
         # the component spheres and their images (components)
         self._cen, self._crad, self._cpar = np.zeros((16, 3)), np.zeros(16), np.zeros(16, dtype=np.int64)
+        self._cfirst, self._cloc = np.zeros(16, dtype=np.int64), np.zeros(16, dtype=np.int64)
         self._img_c, self._img_r, self._img_p = np.zeros((16, 3)), np.zeros(16), np.zeros(16, dtype=np.int64)
         self._img_o = np.zeros((16, 3))
         self._alloc_links(256)
         self.n_links = 0
         self.links_built = self.links_remapped = 0  # maps that built the links, that re-pointed them
-        self._surf_prev = None  # the surface cells the links were built from
+        self._surf_prev = None  # the surface cells the links point at (a view of _prev_buf)
+        self._prev_buf = np.zeros(64, dtype=np.int64)
         # refill densities: a scalar ghosted field (x fastest, as F) with its halo
         nx, ny, nz = (int(v) for v in self.dims)
         self.rho_flat = np.zeros(G)
@@ -155,27 +158,33 @@ class Coupling:
         self.acc_imp = np.zeros((n, 2 * kc.NC), dtype=np.int64)
 
     def components(self, positions, orientations, shape_ids, radii):
-        """The particles' component spheres, and those and their periodic images that meet
-        the ghosted block (kernels.coupling.component_spheres), all in lattice units:
-        ((centres (m, 3), radii (m,), parent index (m,)) in particle order then component
-        order, (shifted centres, radii, parents, offsets from the parent's centre) of the
-        images in component order). Views of scratch arrays kept until the next call."""
+        """The particles' component spheres (kernels.dem.component_positions), and those and
+        their periodic images that meet the ghosted block (kernels.coupling.component_images),
+        all in lattice units: ((centres (m, 3), radii (m,), parent index (m,)) in particle
+        order then component order, (shifted centres, radii, parents, offsets from the
+        parent's centre) of the images in component order). Views of scratch arrays kept
+        until the next call."""
         sh = self.shapes
         shape_ids = np.asarray(shape_ids, dtype=np.int64)
+        px = np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 3)
+        n = len(px)
         m = int(sh.count[shape_ids].sum())
+        self._cfirst = self._grow(self._cfirst, n + 1)
+        self._cloc = self._grow(self._cloc, m)
         self._cen = self._grow(self._cen, m)
         self._crad = self._grow(self._crad, m)
         self._cpar = self._grow(self._cpar, m)
+        kd.component_index(n, shape_ids, sh.first, sh.count, self._cfirst, self._cpar, self._cloc)
+        kd.component_positions(n, px, np.ascontiguousarray(orientations, dtype=np.float64).reshape(-1, 4),
+                               np.ascontiguousarray(radii, dtype=np.float64), shape_ids, sh.first, sh.off, sh.rad,
+                               self._cfirst, self._cen, self._crad)
         k = 27 * m
         self._img_c = self._grow(self._img_c, k)
         self._img_r = self._grow(self._img_r, k)
         self._img_p = self._grow(self._img_p, k)
         self._img_o = self._grow(self._img_o, k)
-        m, k = kc.component_spheres(
-            np.ascontiguousarray(positions, dtype=np.float64).reshape(-1, 3),
-            np.ascontiguousarray(orientations, dtype=np.float64).reshape(-1, 4), shape_ids,
-            np.ascontiguousarray(radii, dtype=np.float64), sh.count, sh.first, sh.off, sh.rad, self.period,
-            self.lo, self.dims, self._cen, self._crad, self._cpar, self._img_c, self._img_r, self._img_p, self._img_o)
+        k = kc.component_images(self._cen, self._crad, self._cpar, m, px, self.period, self.lo, self.dims,
+                                self._img_c, self._img_r, self._img_p, self._img_o)
         return ((self._cen[:m], self._crad[:m], self._cpar[:m]),
                 (self._img_c[:k], self._img_r[:k], self._img_p[:k], self._img_o[:k]))
 
@@ -280,10 +289,9 @@ class Coupling:
         if not kept:
             self.n_links = self._build_links()
             self.links_built += 1
-        if self._surf_prev is None or self._surf_prev.size != self.n_surf or not kept:
-            self._surf_prev = self.surf[:self.n_surf].copy()
-        else:
-            self._surf_prev[:] = self.surf[:self.n_surf]
+        self._prev_buf = self._grow(self._prev_buf, self.n_surf)
+        self._prev_buf[:self.n_surf] = self.surf[:self.n_surf]
+        self._surf_prev = self._prev_buf[:self.n_surf]
         return n_cov + n_unc > 0
 
     def _alloc_links(self, cap, mcap=64, xcap=64):

@@ -60,42 +60,13 @@ def _surface_velocity(p, bx, by, bz, px, pv, pw, period):
 
 
 @numba.njit(cache=True)
-def component_spheres(px, quat, shape_ids, radii, count, first, off, rad, period, lo, dims, cen, crad, cpar,
-                      out_c, out_r, out_p, out_o):
-    """The component spheres of the particles (rows of px (n, 3) centres, quat (n, 4) unit
-    quaternions (w, x, y, z), shape_ids (n,) into the ShapeTable arrays count, first, off
-    (unit offsets) and rad (unit radii), radii (n,) the particles' scales), all in lattice
-    units: cen (m, 3) world centres, crad (m,), cpar (m,) parent rows, in particle order then
-    component order. Then those and their periodic images (shifts 0, -L, +L on each axis with
-    period L > 0, after wrapping the parent's centre into [0, L)) whose box meets the ghosted
-    block [lo, lo + dims): out_c (shifted centres), out_r, out_p, out_o (offset from the
-    parent's centre), in component order then shift order. Capacities: m and 27 m.
-    Returns (m, images)."""
-    m = 0
-    for p in range(px.shape[0]):
-        s = shape_ids[p]
-        w, x, y, z = quat[p, 0], quat[p, 1], quat[p, 2], quat[p, 3]
-        r00 = 1 - 2 * (y * y + z * z)
-        r01 = 2 * (x * y - w * z)
-        r02 = 2 * (x * z + w * y)
-        r10 = 2 * (x * y + w * z)
-        r11 = 1 - 2 * (x * x + z * z)
-        r12 = 2 * (y * z - w * x)
-        r20 = 2 * (x * z - w * y)
-        r21 = 2 * (y * z + w * x)
-        r22 = 1 - 2 * (x * x + y * y)
-        R = radii[p]
-        for k in range(count[s]):
-            c = first[s] + k
-            ox = off[c, 0] * R
-            oy = off[c, 1] * R
-            oz = off[c, 2] * R
-            cen[m, 0] = px[p, 0] + (r00 * ox + r01 * oy + r02 * oz)
-            cen[m, 1] = px[p, 1] + (r10 * ox + r11 * oy + r12 * oz)
-            cen[m, 2] = px[p, 2] + (r20 * ox + r21 * oy + r22 * oz)
-            crad[m] = rad[c] * R
-            cpar[m] = p
-            m += 1
+def component_images(cen, crad, cpar, m, px, period, lo, dims, out_c, out_r, out_p, out_o):
+    """The component spheres cen[:m] (world centres, lattice units; kernels.dem.component_positions),
+    radii crad and parent rows cpar of particles with centres px (n, 3), and their periodic
+    images (shifts 0, -L, +L on each axis with period L > 0, after wrapping the parent's
+    centre into [0, L)) whose box meets the ghosted block [lo, lo + dims): out_c (shifted
+    centres), out_r, out_p, out_o (offset from the parent's centre), in component order then
+    shift order. Capacity: 27 m. Returns their count."""
     sh = np.zeros((3, 3))
     ns = np.ones(3, np.int64)
     for a in range(3):
@@ -131,7 +102,7 @@ def component_spheres(px, quat, shape_ids, radii, count, first, off, rad, period
                     for a in range(3):
                         out_o[n, a] = cen[i, a] - px[p, a]
                     n += 1
-    return m, n
+    return n
 
 
 @numba.njit(cache=True)

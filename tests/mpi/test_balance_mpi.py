@@ -236,8 +236,13 @@ def test_resplits_change_nothing_in_a_dam_break():
     assert len(bal.history) == run.rebalance_count
 
 
+def z_planes(planes, per_rank):
+    """The scene's z planes, or more on many ranks: z slabs need 8 planes a rank
+    (balancer.grid_for) and the cut sets `per_rank` (> 8) on average."""
+    return max(planes, per_rank * WORLD.size)
+
+
 @pytest.mark.mpi(min_size=2)
-@pytest.mark.skipif(WORLD.size > 4, reason="the 32 z planes of the scene give no z slabs of 8 planes on more than 4 ranks")
 def test_z_resplits_compile_nothing_and_change_nothing():
     """With parallel.balance the "auto" grid is z slabs whose populations are allocated at a
     z capacity (balancer.grid_for): re-splits every 20 steps through three sets of z cuts keep
@@ -246,12 +251,15 @@ def test_z_resplits_compile_nothing_and_change_nothing():
     from parlbm.balancer import Balancer
 
     path = os.path.join(SCENES, "dambreak_small.toml")
+    nz = z_planes(32, 8)  # the scene's 32 planes up to 4 ranks (more gas above on more)
+    tall = [f"domain.size=[0.064, 0.008, {nz / 1000}]"]
     steps = 200
-    ref = Run(load_scene(path), WORLD, None, progress=False)
+    ref = Run(load_scene(path, tall), WORLD, None, progress=False)
     ref.run(steps)
-    run = Run(load_scene(path, ["parallel.balance={every=20, threshold=1.000001}"]), WORLD, None, progress=False)
+    run = Run(load_scene(path, tall + ["parallel.balance={every=20, threshold=1.000001}"]), WORLD, None,
+              progress=False)
     p = WORLD.size
-    assert run.grid.dims == (1, 1, p) and run.grid.z_capacity == min(32, -(-2 * 32 // p))
+    assert run.grid.dims == (1, 1, p) and run.grid.z_capacity == min(nz, -(-2 * nz // p))
     sets = z_cut_sets(run, 6)
     kernels = run.fluid.kernels
     bal = Balancer(run, every=20, force=True, propose=cycling(sets), log=False).attach()
@@ -265,7 +273,6 @@ def test_z_resplits_compile_nothing_and_change_nothing():
 
 
 @pytest.mark.mpi(min_size=2)
-@pytest.mark.skipif(WORLD.size > 4, reason="the 36 z planes of the scene give no z slabs of 8 planes on more than 4 ranks")
 def test_z_resplits_change_nothing_with_grains_through_a_surface():
     """Spheres and clumps falling through the surface of a Bingham pool (the scene of
     tests/mpi/test_coupling_fs_mpi.py, 36 cells tall here), balanced on z slabs and re-split
@@ -275,7 +282,7 @@ def test_z_resplits_change_nothing_with_grains_through_a_surface():
     from parlbm.balancer import Balancer
 
     path = os.path.join(SCENES, "coupling_free_surface.toml")
-    tall = ["domain.size=[0.036, 0.012, 0.036]"]
+    tall = [f"domain.size=[0.036, 0.012, {z_planes(36, 9) / 1000}]"]  # 36 planes up to 4 ranks
     steps = 200
     ref = Run(load_scene(path, tall), WORLD, None, progress=False)
     ref.run(steps)
