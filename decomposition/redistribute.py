@@ -73,9 +73,16 @@ def _point_to_point(comm, parts, rcount):
     return out
 
 
+def _x_fastest(ncomp):
+    """The axis order of an array [components..., i, j, k] stored x fastest (the lattice's
+    cell numbering): components, then k, j, i. Its own inverse."""
+    return tuple(range(ncomp)) + (ncomp + 2, ncomp + 1, ncomp)
+
+
 def redistribute_fields(comm, fields, old_grid, new_grid):
-    """{name: block on the old grid} -> {name: block on the new grid} (new arrays). The
-    components and dtype of a name must be the same on every rank. Collective."""
+    """{name: block on the old grid} -> {name: block on the new grid} (new arrays, stored x
+    fastest like the lattice's fields: the copies then run along memory). The components and
+    dtype of a name must be the same on every rank. Collective."""
     size, me = comm.Get_size(), comm.Get_rank()
     names = sorted(fields)
     old_ext = [old_grid.extent(old_grid.coords_of(r)) for r in range(size)]
@@ -88,8 +95,8 @@ def redistribute_fields(comm, fields, old_grid, new_grid):
         if box is not None and r != me:  # what stays on this rank is copied below, not sent
             sl = _local(box, old_ext[me])
             for n in names:
-                a = np.asarray(fields[n])
-                chunks.append(np.ascontiguousarray(a[(Ellipsis,) + sl]).reshape(-1).view(np.uint8))
+                a = np.asarray(fields[n])[(Ellipsis,) + sl].transpose(_x_fastest(len(meta[n][0])))
+                chunks.append(np.ascontiguousarray(a).reshape(-1).view(np.uint8))
         parts.append(np.concatenate(chunks) if chunks else np.zeros(0, np.uint8))
     recv_counts, boxes = [], []
     for r in range(size):
@@ -100,7 +107,8 @@ def redistribute_fields(comm, fields, old_grid, new_grid):
                                for n in names))
     got = _alltoallv(comm, parts, recv_counts)
     my_shape = tuple(hi - lo for lo, hi in new_ext[me])
-    out = {n: np.empty(meta[n][0] + my_shape, meta[n][1]) for n in names}
+    out = {n: np.empty(meta[n][0] + my_shape[::-1], meta[n][1]).transpose(_x_fastest(len(meta[n][0])))
+           for n in names}
     if boxes[me] is not None:  # the overlap of the old and the new block: one copy
         src, dst = _local(boxes[me], old_ext[me]), _local(boxes[me], new_ext[me])
         for n in names:
@@ -115,7 +123,8 @@ def redistribute_fields(comm, fields, old_grid, new_grid):
         for n in names:
             comps, dt = meta[n]
             nbytes = int(np.prod(comps + bshape, dtype=np.int64)) * dt.itemsize
-            out[n][(Ellipsis,) + sl] = got[r][off:off + nbytes].view(dt).reshape(comps + bshape)
+            out[n][(Ellipsis,) + sl] = (got[r][off:off + nbytes].view(dt).reshape(comps + bshape[::-1])
+                                        .transpose(_x_fastest(len(comps))))
             off += nbytes
     return out
 

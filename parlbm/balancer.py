@@ -75,6 +75,51 @@ def grid_for(scene, nranks, shape, cuts=None):
     return tuple(dims), cap
 
 
+def initial_cuts(scene, comm, units, dims, zcap):
+    """Cuts of the process grid `dims` that equalise the fallback cost (FALLBACK) of the
+    scene's initial liquid, or None (the equal split) without a liquid fill to weigh or when
+    they predict no gain (MIN_GAIN). The cells are weighed from the [[fluid.fill]] regions
+    (boundaries.fill_fraction on this rank's block of the equal split): fluid where the
+    fraction is 1 and no neighbour is empty, interface where it is mixed or a full cell has
+    an empty neighbour, gas where it is 0. Walls, obstacles and particles are not counted
+    (the first measured check corrects them). With a z capacity the cuts stay within it.
+    Collective."""
+    from decomposition.cartesian import ProcessGrid, Subdomain
+    from parlbm import boundaries
+
+    if scene.fluid is None or not scene.fluid.fill or scene.has_particles or all(int(d) == 1 for d in dims):
+        return None
+    shape = tuple(int(n) for n in units.shape)
+    equal = ProcessGrid(comm, shape, scene.domain.periodic, dims, None, z_capacity=zcap)
+    sub = Subdomain(equal)
+    frac = boundaries.fill_fraction(scene, units, sub)
+    full, empty = frac >= 1.0, frac <= 0.0
+    near_empty = np.zeros_like(empty)
+    for a in range(3):
+        for s in (-1, 1):
+            near_empty |= np.roll(empty, s, axis=a)
+    codes = np.full(frac.shape, flags.GAS, np.int64)
+    codes[~full & ~empty] = flags.INTERFACE
+    codes[full] = np.where(near_empty[full], flags.INTERFACE, flags.FLUID)
+    codes = codes[1:-1, 1:-1, 1:-1]
+    model = B.CostModel(KINDS, FALLBACK, FALLBACK_OVERHEAD)
+    cuts, gain = [], False
+    for a in range(3):
+        p = int(dims[a])
+        if p == 1:
+            cuts.append((0, shape[a]))
+            continue
+        local = np.zeros((shape[a], len(KINDS)), np.int64)
+        local[:, :5] = B.plane_counts(codes, 5, a, int(sub.start[a]), shape[a])
+        costs = model.costs(B.global_plane_counts(comm, local))
+        cut = B.new_cuts(costs, p, min(MIN_FLUID_WIDTH, shape[a] // p), zcap if a == 2 else None)
+        over = FALLBACK_OVERHEAD * (int(np.prod(dims)) // p)
+        old = tuple(int(v) for v in equal.cuts[a])
+        gain |= B.imbalance(B.block_costs(costs, cut) + over) < MIN_GAIN * B.imbalance(B.block_costs(costs, old) + over)
+        cuts.append(cut)
+    return [list(c) for c in cuts] if gain else None
+
+
 class Balancer:
     """Watches `run` and re-splits it in place (Run.resplit).
 
@@ -103,6 +148,7 @@ class Balancer:
         self.skipped = 0  # re-splits not done: the predicted saving did not pay for their cost
         self.compile_seconds = COMPILE_SECONDS
         self._seen = self._widths(run.grid.cuts)  # block widths whose kernels this process has
+        self.initial_cuts = [list(c) for c in run.grid.cuts]  # the run's first (initial_cuts or equal)
         self._pending_cold = False
         self._mark()
 
@@ -320,6 +366,7 @@ class Balancer:
                                     "first_step_seconds": self.first_step_seconds,
                                     "mean_imbalance": self.mean_imbalance(),
                                     "cost_model": self.model.describe(),
+                                    "initial_cuts": self.initial_cuts,
                                     "cuts": [list(c) for c in self.run.grid.cuts]}
 
     def summary(self):

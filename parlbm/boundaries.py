@@ -130,22 +130,14 @@ class Links:
         # walls and obstacles are static, so the list is built once and does not depend on
         # where the particles are. fill and the forces skip the links of cells that are not
         # fluid or interface now.
-        fluid = np.zeros(flag.shape, dtype=bool, order="F")
-        fluid[1:-1, 1:-1, 1:-1] = flag[1:-1, 1:-1, 1:-1] != SOLID
         flat_flag = flag.ravel(order="F")
-        cells = np.flatnonzero(fluid.ravel(order="F"))
-        xs, qs = [], []
-        for q in range(1, 19):
-            o = int(C[q, 0] * self.sx + C[q, 1] * self.sy + C[q, 2] * self.sz)
-            solid = flat_flag[cells - o] == SOLID
-            xs.append(cells[solid])
-            qs.append(np.full(int(solid.sum()), q, dtype=np.int64))
-        x = np.concatenate(xs) if xs else np.zeros(0, np.int64)
-        q = np.concatenate(qs) if qs else np.zeros(0, np.int64)
-        order = np.lexsort((q, x))  # cell order, then direction: deterministic
-        self.x, self.q = x[order].astype(np.int64), q[order].astype(np.int64)
-        off = C[self.q, 0] * self.sx + C[self.q, 1] * self.sy + C[self.q, 2] * self.sz
-        y = self.x - off
+        nx, ny, nz = self.shape
+        self.off = (C[:, 0] * self.sx + C[:, 1] * self.sy + C[:, 2] * self.sz).astype(np.int64)
+        counts = np.zeros(nz, np.int64)
+        n = kb.solid_link_counts(flat_flag, nx, ny, nz, self.off, counts)
+        self.x, self.q = np.empty(n, np.int64), np.empty(n, np.int64)
+        kb.solid_links(flat_flag, nx, ny, nz, self.off, counts, self.x, self.q)  # cell order, then direction
+        y = self.x - self.off[self.q]
         self.bid = bid.ravel(order="F")[y].astype(np.int64)
         self.kind = table.kind[self.bid].copy()
         # Source cell s = y + n and mirrored direction for free-slip / outflow links.
@@ -166,13 +158,11 @@ class Links:
         # fill(): the no-slip links as runs of consecutive link cells per direction (a copy
         # each, kernels.boundary.fill_no_slip_runs), the other kinds per cell (fill_links).
         nos = self.kind == kb.NO_SLIP
-        order = np.lexsort((self.x[nos], self.q[nos]))
-        xq, qq = self.x[nos][order], self.q[nos][order]
-        first = np.flatnonzero((np.diff(xq, prepend=-2) != 1) | (np.diff(qq, prepend=-1) != 0))
-        self.ns_q, self.ns_start = qq[first], xq[first]
-        self.ns_len = np.diff(np.append(first, xq.size)).astype(np.int64)
+        m = int(nos.sum())
+        run_q, run_start, run_len = (np.empty(m, np.int64) for _ in range(3))
+        nr = kb.direction_runs(self.x, self.q, nos, run_q, run_start, run_len)
+        self.ns_q, self.ns_start, self.ns_len = run_q[:nr].copy(), run_start[:nr].copy(), run_len[:nr].copy()
         self.ns_chunk = run_chunks(self.ns_len)
-        self.off = (C[:, 0] * self.sx + C[:, 1] * self.sy + C[:, 2] * self.sz).astype(np.int64)
         g = ~nos
         self.g_x = self.x[g]  # still in (cell, direction) order
         self.g_code = (self.q + 32 * self.kind + 256 * self.bid)[g]  # packed for fill_links

@@ -71,9 +71,12 @@ class Fluid:
     LAP_PREPARE = "fluid: halo exchange, wall links"
 
     def __init__(self, sub, flag, bid, table, tau, collision="trt", gravity=(0.0, 0.0, 0.0),
-                 dtype=np.float64, magic=TRT_MAGIC, rheology=None):
+                 dtype=np.float64, magic=TRT_MAGIC, rheology=None, buffer=None):
         """`rheology`: a parlbm.rheology.Rheology (the local relaxation time of the rheology /
-        LES phase, parlbm.rheology.LocalTau) or None (one tau, ConstantTau)."""
+        LES phase, parlbm.rheology.LocalTau) or None (one tau, ConstantTau). `buffer`: an
+        array to hold the populations when it has their size and dtype (a re-split passes the
+        last block's: its pages are mapped already; what it holds is overwritten by the state
+        loaded next), else they get a new one."""
         self.sub = sub
         self.shape = tuple(sub.ghosted_shape)
         self.G = int(np.prod(self.shape))  # cells of the ghosted block
@@ -89,7 +92,11 @@ class Fluid:
         self.omp, self.omm = relaxation_rates(tau, collision, magic)
         self.tau = tau
         self.g = tuple(float(v) for v in gravity)
-        self.F = np.zeros(2 * Q * self.GS, dtype=self.dtype)
+        size = 2 * Q * self.GS
+        if buffer is not None and buffer.dtype == self.dtype and buffer.size == size and buffer.ndim == 1:
+            self.F = buffer
+        else:
+            self.F = np.zeros(size, dtype=self.dtype)
         # lattice mass that came in through open faces (this rank), an exact integer in units
         # of 2^-kernels.boundary.INFLOW_EXP (Links.inflow): rank-invariant sums
         self.boundary_inflow = 0

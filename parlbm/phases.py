@@ -229,7 +229,8 @@ class FluidPhase(Phase):
     U_RUNAWAY = 0.4   # lattice speed beyond which a run is declared unstable (Mach ~0.7)
     CHECK_EVERY = 100  # steps between NaN / runaway checks
 
-    def __init__(self, run):
+    def __init__(self, run, buffer=None):
+        """`buffer`: see parlbm.fluid.Fluid."""
         from parlbm.fluid import Fluid
         from parlbm.rheology import Rheology
 
@@ -240,7 +241,7 @@ class FluidPhase(Phase):
         dtype = np.float32 if scene.numerics.precision == "float32" else np.float64
         rheology = Rheology.from_scene(scene.fluid, p)  # None: constant tau, no cost
         self.fluid = Fluid(sub, flag, bid, self.table, p.tau, scene.fluid.collision, p.gravity_lattice, dtype,
-                           scene.fluid.trt_magic, rheology)
+                           scene.fluid.trt_magic, rheology, buffer)
         self.surface = None  # the free-surface phase, when there is one
         self.clipping_warning = None  # said once per run (_clipping)
 
@@ -489,11 +490,14 @@ class FreeSurfacePhase(Phase):
     name = "free surface"
 
     def __init__(self, fluid_phase, run, fill):
-        """`fill`: the scene's initial liquid fraction of the ghosted block."""
+        """`fill`: the scene's initial liquid fraction of the ghosted block; None: no initial
+        state (load_state puts one in: a re-split)."""
         from parlbm.freesurface import FreeSurface
 
         self.fs = fs = FreeSurface(fluid_phase.fluid)
         fluid_phase.surface = self
+        if fill is None:
+            return
         scene, p, sub = run.scene, run.units, run.sub
         depth = boundaries.liquid_depth(scene, p, sub)
         rho0 = np.exp(3.0 * float(np.linalg.norm(p.gravity_lattice)) * depth)
@@ -950,24 +954,34 @@ def unsupported(scene):
     return None
 
 
-def build(run):
-    """The phases of `run.scene`, in time-step order. Collective."""
+def build(run, restoring=None, buffer=None):
+    """The phases of `run.scene`, in time-step order. `restoring`: None for a new run (the
+    initial state from the scene), else the phase names of the run whose state load_state
+    will put in next (a re-split): the same phases, without the initial state (the fill, the
+    equilibrium populations: the state's interior and the halo exchanges after it set every
+    cell that is not solid; the ghost cells of walls and open faces are solid, from the
+    scene's flags). `buffer`: for the populations (parlbm.fluid.Fluid). Collective."""
     scene = run.scene
     phases = []
     if scene.fluid is not None:
-        fluid = FluidPhase(run)
+        fluid = FluidPhase(run, buffer)
         phases.append(fluid)
         if fluid.fluid.rheology is not None:
             phases.append(RheologyPhase(fluid))
-        fill = boundaries.fill_fraction(scene, run.units, run.sub)
-        if _has_gas(run, fluid.fluid, fill):  # a fully filled scene pays nothing for a free surface
+        if restoring is None:
+            fill = boundaries.fill_fraction(scene, run.units, run.sub)
+            surface = _has_gas(run, fluid.fluid, fill)  # a fully filled scene pays nothing for a free surface
+        else:
+            surface, fill = FreeSurfacePhase.name in restoring, None
+        if surface:
             phases.append(FreeSurfacePhase(fluid, run, fill))
         else:
             # between stream-collide and halo exchange only the kernels and the coupling's
             # refill write populations: the kernels write the periodic images within the
             # block too, the refill those of its cells (kernels.coupling.wrap_images)
             fluid.fluid.kernel_wrap()
-        fluid.start()
+        if restoring is None:
+            fluid.start()
     if scene.has_particles:
         granular = GranularPhase(run)
         phases.append(granular)

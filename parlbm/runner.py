@@ -60,10 +60,13 @@ class Run:
         import numba
 
         from decomposition.halo import set_wait_policy
-        from parlbm.balancer import grid_for
+        from parlbm.balancer import grid_for, initial_cuts
 
         set_wait_policy(comm, numba.get_num_threads())  # poll without naps when the ranks have cores of their own
         dims, zcap = grid_for(scene, comm.Get_size(), p.shape, cuts)
+        if cuts is None and scene.parallel.balance is not None:
+            # balanced from the first step: the cuts of the fallback cost of the initial fill
+            cuts = initial_cuts(scene, comm, p, dims, zcap)
         self.grid = ProcessGrid(comm, p.shape, scene.domain.periodic, dims, cuts, z_capacity=zcap)
         self.sub = Subdomain(self.grid)
         self.sim = None
@@ -92,10 +95,11 @@ class Run:
         return next((ph for ph in self.phases if isinstance(ph, FluidPhase)), None)
 
     # -- physics -------------------------------------------------------------------------
-    def _build_phases(self, laps=None):
+    def _build_phases(self, laps=None, restoring=None, buffer=None):
         """The scene's phases on the current grid and subdomain, and the time step they
-        compose (timed into `laps`, new ones by default). Collective."""
-        self.phases = phases.build(self)
+        compose (timed into `laps`, new ones by default); `restoring`, `buffer`: see
+        phases.build. Collective."""
+        self.phases = phases.build(self, restoring, buffer)
         by = {type(ph).__name__: ph for ph in self.phases}
         self.fluid = by["FluidPhase"].fluid if "FluidPhase" in by else None
         self.rheology = self.fluid.rheology if self.fluid is not None else None
@@ -159,9 +163,11 @@ class Run:
         state = redistribute(comm, self.state(), old, new, owners)
         laps, exchange = self.timestep.laps, self.timestep.exchange_seconds
         dem_timers = dict(self.granular.timers) if self.granular is not None else None
+        names = [ph.name for ph in self.phases]
+        buffer = self.fluid.F if self.fluid is not None else None  # the state is out of it now
         self.phases = self.timestep = self.fluid = self.rheology = self.fs = self.granular = None
         self.grid, self.sub = new, Subdomain(new)
-        self._build_phases(laps)
+        self._build_phases(laps, restoring=names, buffer=buffer)
         self.timestep.exchange_seconds = exchange
         if dem_timers is not None:
             self.granular.timers.update(dem_timers)

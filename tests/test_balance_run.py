@@ -12,8 +12,9 @@ from parlbm.output import read_series
 from xdmfcheck import xdmf_problems
 
 SCENE = os.path.join(REPO, "tests", "scenes", "dambreak_small.toml")
-# snapshots every 40 steps; one balance check at step 100, on the fallback weights (the first
-# interval is not fitted), so the new cuts are the same in every run: one set of new block shapes.
+# snapshots every 40 steps; the first cuts and one balance check at step 100 on the fallback
+# weights (the first interval is not fitted), so the cuts are the same in every run: one set of
+# new block shapes.
 # PARLBM_BALANCE_FORCE: re-split although a run of 150 steps would not pay for it.
 SETS = ["--set", "output.every=0.002", "--set", "output.checkpoint_every=0.005", "--quiet"]
 BALANCE = ["--set", "parallel.balance={every=100, threshold=1.000001}"]
@@ -37,8 +38,12 @@ def test_balanced_run_writes_what_the_static_one_writes(tmp_path):
     info = json.load(open(os.path.join(bal, "run.json")))
     assert len(info["rebalance"]) == 1, p.stdout
     r = info["rebalance"][0]
-    # with balancing the "auto" grid is z slabs (balancer.grid_for): the z cuts move
-    assert r["step"] == 100 and r["old_cuts"][2] == [0, 16, 32] and r["new_cuts"][2] != [0, 16, 32]
+    # with balancing the "auto" grid is z slabs (balancer.grid_for), cut from the first step
+    # where the fallback cost of the initial fill is equal (balancer.initial_cuts): the liquid
+    # at the bottom gets the thinner slab; then the z cuts move
+    first = info["load_balance"]["initial_cuts"]
+    assert first[:2] == [[0, 64], [0, 8]] and first[2][0] == 0 and 4 <= first[2][1] < 16 and first[2][2] == 32
+    assert r["step"] == 100 and r["old_cuts"] == first and r["new_cuts"][2] != first[2]
     assert r["new_cuts"][:2] == [[0, 64], [0, 8]] and r["seconds"] > 0
     assert info["load_balance"]["rebalance_count"] == 1 and info["load_balance"]["cuts"] == r["new_cuts"]
     # the physics did not change: every snapshot to the bit

@@ -204,6 +204,82 @@ def flag_runs(flag, value, run_start, run_len):
 
 
 @numba.njit(parallel=True, cache=True)
+def solid_link_counts(flag, nx, ny, nz, off, counts):
+    """counts[k] = the links (x, q) of interior plane k of a ghosted flag field (flat, x
+    fastest): x a non-solid interior cell, q = 1..18 with x - off[q] solid. Returns their
+    total."""
+    for k in numba.prange(1, nz - 1):
+        n = 0
+        for j in range(1, ny - 1):
+            row = nx * (j + ny * k)
+            for i in range(1, nx - 1):
+                x = row + i
+                if flag[x] == SOLID:
+                    continue
+                for q in range(1, 19):
+                    if flag[x - off[q]] == SOLID:
+                        n += 1
+        counts[k] = n
+    total = 0
+    for k in range(nz):
+        total += counts[k]
+    return total
+
+
+@numba.njit(parallel=True, cache=True)
+def solid_links(flag, nx, ny, nz, off, counts, out_x, out_q):
+    """The links of solid_link_counts into out_x, out_q, in cell order and, per cell, in
+    direction order (counts: its per-plane counts)."""
+    first = np.zeros(nz + 1, np.int64)
+    for k in range(nz):
+        first[k + 1] = first[k] + counts[k]
+    for k in numba.prange(1, nz - 1):
+        n = first[k]
+        for j in range(1, ny - 1):
+            row = nx * (j + ny * k)
+            for i in range(1, nx - 1):
+                x = row + i
+                if flag[x] == SOLID:
+                    continue
+                for q in range(1, 19):
+                    if flag[x - off[q]] == SOLID:
+                        out_x[n] = x
+                        out_q[n] = q
+                        n += 1
+
+
+@numba.njit(cache=True)
+def direction_runs(x, q, take, run_q, run_start, run_len):
+    """The links with take[l] (in cell order, then direction: x ascending for each q) as runs
+    of consecutive cells per direction, direction by direction: run_q, run_start, run_len
+    (capacity: the links taken). Returns the number of runs."""
+    last = np.full(19, -2, np.int64)  # the last cell of each direction's open run
+    cnt = np.zeros(19, np.int64)  # runs of each direction
+    for l in range(x.size):
+        if take[l]:
+            d = q[l]
+            if x[l] != last[d] + 1:
+                cnt[d] += 1
+            last[d] = x[l]
+    first = np.zeros(20, np.int64)
+    for d in range(19):
+        first[d + 1] = first[d] + cnt[d]
+    pos = first[:19].copy() - 1
+    last[:] = -2
+    for l in range(x.size):
+        if take[l]:
+            d = q[l]
+            if x[l] != last[d] + 1:
+                pos[d] += 1
+                run_q[pos[d]] = d
+                run_start[pos[d]] = x[l]
+                run_len[pos[d]] = 0
+            run_len[pos[d]] += 1
+            last[d] = x[l]
+    return first[19]
+
+
+@numba.njit(parallel=True, cache=True)
 def fill_no_slip_runs(F, base, G, run_q, run_start, run_len, chunk, off):
     """No-slip bounce-back by runs: for run r, the link cells x = run_start[r] + t (t <
     run_len[r]) all have a no-slip link in direction q = run_q[r], and the solid slot

@@ -273,6 +273,35 @@ def test_z_resplits_compile_nothing_and_change_nothing():
 
 
 @pytest.mark.mpi(min_size=2)
+def test_z_resplits_change_nothing_with_an_inflow():
+    """The dam break of the z re-split test fed through an inflow face at x_min (a re-split
+    builds the phases without the initial fill and populations, phases.build): re-splits
+    every 20 steps give the state, fields and inflow books of the run without balancing to
+    the bit."""
+    from parlbm.balancer import Balancer
+
+    path = os.path.join(SCENES, "dambreak_small.toml")
+    more = [f"domain.size=[0.064, 0.008, {z_planes(32, 8) / 1000}]",
+            'boundary.x_min={type="velocity", value=[0.05, 0.0, 0.0]}']
+    steps = 160
+    ref = Run(load_scene(path, more), WORLD, None, progress=False)
+    ref.run(steps)
+    run = Run(load_scene(path, more + ["parallel.balance={every=20, threshold=1.000001}"]), WORLD, None,
+              progress=False)
+    sets = z_cut_sets(run, 6)
+    Balancer(run, every=20, force=True, propose=cycling(sets), log=False).attach()
+    run.run(steps)
+    assert run.rebalance_count == steps // 20
+    assert_same_state(gathered_state(ref), gathered_state(run), wet_cells(ref))
+    for name in ("fill", "flag", "velocity", "pressure"):
+        assert np.array_equal(assembled(run, run.fields([name])[name]), assembled(ref, ref.fields([name])[name])), name
+    a, b = ref.diagnostics(), run.diagnostics()
+    assert a["boundary_mass_in"] > 0
+    for col in ("fluid_mass", "boundary_mass_in", "kinetic_energy"):
+        assert a[col] == b[col], col
+
+
+@pytest.mark.mpi(min_size=2)
 def test_z_resplits_change_nothing_with_grains_through_a_surface():
     """Spheres and clumps falling through the surface of a Bingham pool (the scene of
     tests/mpi/test_coupling_fs_mpi.py, 36 cells tall here), balanced on z slabs and re-split
