@@ -129,6 +129,49 @@ def redistribute_fields(comm, fields, old_grid, new_grid):
     return out
 
 
+def shift_planes(comm, F, base, ncomp, stride, plane, old_z, new_z):
+    """Move a field stored z slowest from the old z slabs to the new ones in place (a z
+    re-split whose blocks keep their x and y extents and the allocation): component c of
+    this rank's block is F[base + c stride:], one ghost plane, then its interior planes of
+    `plane` elements each. `old_z`, `new_z`: every rank's interior z extent (global
+    (lo, hi)) before and after. The planes that stay on this rank move within F, the others
+    go to their new owners (one Alltoallv); ghost planes are left as they are (the caller
+    exchanges them). Collective."""
+    size, me = comm.Get_size(), comm.Get_rank()
+    (o0, o1), (n0, n1) = old_z[me], new_z[me]
+    itemsize = F.dtype.itemsize
+
+    def block(c, k0, k1):  # component c, ghosted local planes k0:k1
+        at = base + c * stride
+        return F[at + k0 * plane:at + k1 * plane]
+
+    parts = []
+    for r in range(size):
+        lo, hi = max(o0, new_z[r][0]), min(o1, new_z[r][1])
+        if r == me or lo >= hi:
+            parts.append(np.zeros(0, np.uint8))
+            continue
+        buf = np.empty((ncomp, (hi - lo) * plane), F.dtype)
+        for c in range(ncomp):
+            buf[c] = block(c, lo - o0 + 1, hi - o0 + 1)
+        parts.append(buf.reshape(-1).view(np.uint8))
+    recv = []
+    for r in range(size):
+        lo, hi = max(old_z[r][0], n0), min(old_z[r][1], n1)
+        recv.append((lo, hi) if r != me and lo < hi else None)
+    got = _alltoallv(comm, parts, [0 if b is None else ncomp * (b[1] - b[0]) * plane * itemsize for b in recv])
+    lo, hi = max(o0, n0), min(o1, n1)
+    if lo < hi and o0 != n0:  # the planes that stay (overlapping copies: numpy buffers them)
+        for c in range(ncomp):
+            np.copyto(block(c, lo - n0 + 1, hi - n0 + 1), block(c, lo - o0 + 1, hi - o0 + 1))
+    for r, b in enumerate(recv):
+        if b is None:
+            continue
+        data = got[r].view(F.dtype).reshape(ncomp, -1)
+        for c in range(ncomp):
+            block(c, b[0] - n0 + 1, b[1] - n0 + 1)[...] = data[c]
+
+
 def _records(cols):
     """{column: array} -> structured array (columns in sorted order)."""
     names = sorted(cols)

@@ -12,6 +12,10 @@ and step (stream-collide), interface 100 ns (exchange, reconstruction, conversio
 2 ns (flag scans, stability-check moments), solid 3 ns (wall slots), a particle cell 20 ns
 (until the coupling measures it), a particle 1 us per DEM step; fixed 0.3 ms per step.
 
+The first cuts of a balanced run (Run, initial_cuts) equalise the fallback cost of the
+scene's initial liquid, so that the run starts balanced; a scene with particles starts on the
+equal split.
+
 The measure is the series column's: each rank's wall time in its steps, the time in halo
 exchanges and in the DEM's particle exchanges left out (Run.compute_seconds). The first
 interval of a run (its first step loads or compiles the kernels) is not fitted, and the

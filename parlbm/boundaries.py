@@ -137,24 +137,9 @@ class Links:
         n = kb.solid_link_counts(flat_flag, nx, ny, nz, self.off, counts)
         self.x, self.q = np.empty(n, np.int64), np.empty(n, np.int64)
         kb.solid_links(flat_flag, nx, ny, nz, self.off, counts, self.x, self.q)  # cell order, then direction
-        y = self.x - self.off[self.q]
-        self.bid = bid.ravel(order="F")[y].astype(np.int64)
-        self.kind = table.kind[self.bid].copy()
-        # Source cell s = y + n and mirrored direction for free-slip / outflow links.
-        self.src = np.full(self.x.shape, -1, dtype=np.int64)
-        self.qs = self.q.copy()
-        special = np.isin(self.kind, (kb.FREE_SLIP, kb.OUTFLOW))
-        if special.any():
-            axis = table.face_axis[self.bid[special]]
-            inward = table.face_inward[self.bid[special]]
-            stride = np.array([self.sx, self.sy, self.sz])[axis]
-            s = y[special] + inward * stride
-            ok = (s >= 0) & (s < flat_flag.size)
-            ok[ok] &= flat_flag[s[ok]] != SOLID  # fill_links checks at each fill that s is liquid
-            src = np.where(ok, s, -1)
-            self.src[special] = src
-            mirrored = MIRROR[self.q[special], axis]
-            self.qs[special] = np.where(self.kind[special] == kb.FREE_SLIP, mirrored, self.q[special])
+        self.bid = np.empty(n, np.int64)
+        kb.link_bids(self.x, self.q, self.off, bid.ravel(order="F"), self.bid)
+        self.kind = table.kind[self.bid]
         # fill(): the no-slip links as runs of consecutive link cells per direction (a copy
         # each, kernels.boundary.fill_no_slip_runs), the other kinds per cell (fill_links).
         nos = self.kind == kb.NO_SLIP
@@ -163,30 +148,36 @@ class Links:
         nr = kb.direction_runs(self.x, self.q, nos, run_q, run_start, run_len)
         self.ns_q, self.ns_start, self.ns_len = run_q[:nr].copy(), run_start[:nr].copy(), run_len[:nr].copy()
         self.ns_chunk = run_chunks(self.ns_len)
-        g = ~nos
-        self.g_x = self.x[g]  # still in (cell, direction) order
-        self.g_code = (self.q + 32 * self.kind + 256 * self.bid)[g]  # packed for fill_links
-        self.g_src, self.g_qs = self.src[g], self.qs[g]
-        # the other links grouped by cell: those of cell c are g_x[g_cell_start[c]:g_cell_start[c + 1]]
-        self.g_cell_start = np.flatnonzero(np.diff(self.g_x, prepend=-1, append=-2)).astype(np.int64)
+        # Source cell s = y + n and mirrored direction for free-slip / outflow links; the
+        # links that are not no-slip grouped by cell: those of cell c are
+        # g_x[g_cell_start[c]:g_cell_start[c + 1]] (still in (cell, direction) order)
+        self.src, self.qs = np.empty(n, np.int64), np.empty(n, np.int64)
+        ng = n - m
+        self.g_x, self.g_code, self.g_src, self.g_qs = (np.empty(ng, np.int64) for _ in range(4))
+        starts = np.empty(ng + 1, np.int64)
+        ncell = kb.other_links(self.x, self.q, self.bid, self.kind, self.off, np.array([self.sx, self.sy, self.sz]),
+                               table.face_axis, table.face_inward, MIRROR, flat_flag, self.src, self.qs,
+                               self.g_x, self.g_code, self.g_src, self.g_qs, starts)
+        self.g_cell_start = starts[:ncell + 1].copy()
         self.cells = np.arange(self.g_cell_start.size - 1, dtype=np.int64)  # those fill_links visits (a free surface sets it)
         self.table = table
         # The obstacles' links, obstacle by obstacle: those of obstacle o are
         # obstacle_links[obstacle_span[o]:obstacle_span[o + 1]] (indices into x), c_qb of each.
         nobst = len(table.kind) - FIRST_OBSTACLE
-        by = np.argsort(self.bid, kind="stable")
-        by = by[self.bid[by] >= FIRST_OBSTACLE]
+        by = np.flatnonzero(self.bid >= FIRST_OBSTACLE)
+        by = by[np.argsort(self.bid[by], kind="stable")]
         self.obstacle_links = by.astype(np.int64)
         self.obstacle_span = np.searchsorted(self.bid[by], FIRST_OBSTACLE + np.arange(nobst + 1)).astype(np.int64)
         self.obstacle_c = C[OPPOSITE[self.q[by]]].astype(np.float64)
         self.obstacle_m = np.zeros(by.size)
-        # Links through which mass can cross the domain boundary.
-        face = (self.bid >= 1) & (self.bid <= 6)
-        axis = np.where(face, table.face_axis[np.clip(self.bid, 0, len(table.face_axis) - 1)], 0)
-        normal_u = table.u[self.bid, axis] != 0.0
-        is_open = face & (((self.kind == kb.VELOCITY) & normal_u) | (self.kind == kb.PRESSURE)
-                          | (self.kind == kb.OUTFLOW))
-        self.open = np.flatnonzero(is_open).astype(np.int64)
+        # Links through which mass can cross the domain boundary: those of the open faces.
+        b = np.arange(len(table.kind))
+        face = (b >= 1) & (b <= 6)
+        axis = np.where(face, table.face_axis, 0)
+        normal_u = table.u[b, axis] != 0.0
+        open_bid = face & (((table.kind == kb.VELOCITY) & normal_u) | (table.kind == kb.PRESSURE)
+                           | (table.kind == kb.OUTFLOW))
+        self.open = (np.flatnonzero(open_bid[self.bid]) if open_bid.any() else np.zeros(0)).astype(np.int64)
 
     def __len__(self):
         return int(self.x.size)

@@ -439,7 +439,8 @@ class FluidPhase(Phase):
 
     def load_state(self, state):
         f = self.fluid
-        f.copy(f.parity)[:, 1:-1, 1:-1, 1:-1] = state["fluid/f"][1]
+        if "fluid/f" in state:  # a z re-split moves the populations in place (Run.resplit)
+            f.copy(f.parity)[:, 1:-1, 1:-1, 1:-1] = state["fluid/f"][1]
         if "fluid/boundary_inflow" in state:  # the total goes to rank 0
             rec = state["fluid/boundary_inflow"][1]
             total = int_total(rec, "inflow")
@@ -672,7 +673,9 @@ class CouplingPhase(Phase):
                       ("w", np.float64, 3), ("q", np.float64, 4), ("radius", np.float64), ("shape", np.int64),
                       ("m", np.float64)])
 
-    def __init__(self, run, fluid_phase, granular_phase):
+    def __init__(self, run, fluid_phase, granular_phase, initial=True):
+        """`initial`: map the particles of the initial state onto the lattice (False: a
+        re-split, whose load_state maps the particles of the state it loads)."""
         from parlbm.coupling import Coupling
 
         self.run = run
@@ -714,11 +717,11 @@ class CouplingPhase(Phase):
         self.rows = None
         self.prev_ids, self.prev = None, None  # the last step's force of the particles on or near this block
         self.substeps = granular_phase.substeps
-        # the particles of the initial state on the lattice
-        self._map()
-        self._surface_after_map()
-        self.fluid.prepare()
-        self.cp.fill()
+        if initial:  # the particles of the initial state on the lattice
+            self._map()
+            self._surface_after_map()
+            self.fluid.prepare()
+            self.cp.fill()
 
     # -- time step -----------------------------------------------------------------------
     def pieces(self):
@@ -988,7 +991,7 @@ def build(run, restoring=None, buffer=None):
         if scene.fluid is not None:
             # after the fluid's phases: its pieces in the slots "map", "boundaries" (after the
             # fluid's halo exchange and wall links) and "forces"
-            phases.append(CouplingPhase(run, fluid, granular))
+            phases.append(CouplingPhase(run, fluid, granular, initial=restoring is None))
     return phases
 
 

@@ -152,7 +152,8 @@ class Run:
         schedules, the writers and the timers go on. Returns the wall seconds it took (the
         largest over the ranks). Collective."""
         from decomposition.migration import Migrator
-        from decomposition.redistribute import redistribute
+        from decomposition.redistribute import redistribute, shift_planes
+        from parlbm.lattice import Q
 
         comm = self.comm
         comm.Barrier()
@@ -160,14 +161,27 @@ class Run:
         old = self.grid
         new = ProcessGrid(comm, old.global_shape, old.periodic, old.dims, cuts, z_capacity=old.z_capacity)
         owners = Migrator(new, self.scene.domain.dx).owners if self.granular is not None else None
-        state = redistribute(comm, self.state(), old, new, owners)
+        state = self.state()
+        buffer = self.fluid.F if self.fluid is not None else None
+        in_place = self._moves_in_place(new)
+        if in_place:  # the populations move within their buffer; the new blocks take it
+            fl = self.fluid
+            del state["fluid/f"]
+            parity, plane = fl.parity, fl.shape[0] * fl.shape[1]
+            shift_planes(comm, fl.F, parity * Q * fl.GS, Q, fl.GS, plane,
+                         [old.extent(old.coords_of(r))[2] for r in range(comm.Get_size())],
+                         [new.extent(new.coords_of(r))[2] for r in range(comm.Get_size())])
+        state = redistribute(comm, state, old, new, owners)
         laps, exchange = self.timestep.laps, self.timestep.exchange_seconds
         dem_timers = dict(self.granular.timers) if self.granular is not None else None
         names = [ph.name for ph in self.phases]
-        buffer = self.fluid.F if self.fluid is not None else None  # the state is out of it now
         self.phases = self.timestep = self.fluid = self.rheology = self.fs = self.granular = None
         self.grid, self.sub = new, Subdomain(new)
         self._build_phases(laps, restoring=names, buffer=buffer)
+        if in_place:
+            if self.fluid.F is not buffer:
+                raise RuntimeError("re-split: the new blocks did not take the population buffer")
+            self.fluid.parity = parity
         self.timestep.exchange_seconds = exchange
         if dem_timers is not None:
             self.granular.timers.update(dem_timers)
@@ -181,6 +195,15 @@ class Run:
         seconds = _time.perf_counter() - t0
         self.resplit_seconds += seconds
         return comm.allreduce(seconds, op=_max())
+
+    def _moves_in_place(self, new):
+        """Whether a re-split onto grid `new` can move the populations within their buffer
+        (decomposition.redistribute.shift_planes): only the z cuts move and the new blocks
+        have the old copy stride (the z capacity) and dtype. The same on every rank. Local."""
+        old, fl = self.grid, self.fluid
+        if fl is None or old.z_capacity is None or list(old.cuts[:2]) != list(new.cuts[:2]):
+            return False
+        return Subdomain(new).copy_cells == fl.GS == fl.layout[2]
 
     def check_stability(self, moments=None):
         """Stop the run (InstabilityError on every rank) on NaN or runaway speed. Collective."""

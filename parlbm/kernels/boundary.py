@@ -248,6 +248,52 @@ def solid_links(flag, nx, ny, nz, off, counts, out_x, out_q):
                         n += 1
 
 
+@numba.njit(parallel=True, cache=True)
+def link_bids(x, q, off, bid, out):
+    """out[l] = bid of the solid cell link l pulls from, x[l] - off[q[l]]."""
+    for l in numba.prange(x.size):
+        out[l] = bid[x[l] - off[q[l]]]
+
+
+@numba.njit(cache=True)
+def other_links(x, q, bid, kind, off, strides, face_axis, face_inward, mirror, flag, src, qs,
+                g_x, g_code, g_src, g_qs, g_cell_start):
+    """For every link l (cell order, then direction): the source cell src[l] (s = y + n of a
+    free-slip or outflow link whose solid cell y is on a face with inward normal n, when s is
+    in the block and not solid; else -1) and the direction qs[l] it copies (mirrored along n
+    for free slip, else q[l]). The links that are not no-slip, in the same order, into g_x,
+    g_code (q + 32 kind + 256 bid, for fill_links), g_src, g_qs (capacity: their number), and
+    where each cell's group of them starts into g_cell_start (capacity: their number + 1).
+    Returns the number of cells with such links."""
+    m = 0
+    c = 0
+    for l in range(x.size):
+        k = kind[l]
+        s = -1
+        d = q[l]
+        if k == FREE_SLIP or k == OUTFLOW:
+            b = bid[l]
+            a = face_axis[b]
+            t = x[l] - off[q[l]] + face_inward[b] * strides[a]
+            if t >= 0 and t < flag.size and flag[t] != SOLID:
+                s = t
+            if k == FREE_SLIP:
+                d = mirror[q[l], a]
+        src[l] = s
+        qs[l] = d
+        if k != NO_SLIP:
+            if m == 0 or x[l] != g_x[m - 1]:
+                g_cell_start[c] = m
+                c += 1
+            g_x[m] = x[l]
+            g_code[m] = q[l] + 32 * k + 256 * bid[l]
+            g_src[m] = s
+            g_qs[m] = d
+            m += 1
+    g_cell_start[c] = m
+    return c
+
+
 @numba.njit(cache=True)
 def direction_runs(x, q, take, run_q, run_start, run_len):
     """The links with take[l] (in cell order, then direction: x ascending for each q) as runs
