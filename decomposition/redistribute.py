@@ -129,47 +129,62 @@ def redistribute_fields(comm, fields, old_grid, new_grid):
     return out
 
 
-def shift_planes(comm, F, base, ncomp, stride, plane, old_z, new_z):
+def shift_planes(comm, F, base, spare, ncomp, stride, plane, old_z, new_z):
     """Move a field stored z slowest from the old z slabs to the new ones in place (a z
     re-split whose blocks keep their x and y extents and the allocation): component c of
     this rank's block is F[base + c stride:], one ghost plane, then its interior planes of
-    `plane` elements each. `old_z`, `new_z`: every rank's interior z extent (global
-    (lo, hi)) before and after. The planes that stay on this rank move within F, the others
-    go to their new owners (one Alltoallv); ghost planes are left as they are (the caller
-    exchanges them). Collective."""
+    `plane` elements each. `spare`: the offset of an equal region of F that may be
+    overwritten (the other population copy), which takes the planes from the other ranks
+    while those that stay move. `old_z`, `new_z`: every rank's interior z extent (global
+    (lo, hi)) before and after. Ghost planes are left as they are (the caller exchanges them).
+    The messages go from F to F (MPI vector types over the components). Collective."""
+    from decomposition.halo import wait_yielding
+
     size, me = comm.Get_size(), comm.Get_rank()
     (o0, o1), (n0, n1) = old_z[me], new_z[me]
-    itemsize = F.dtype.itemsize
-
-    def block(c, k0, k1):  # component c, ghosted local planes k0:k1
-        at = base + c * stride
-        return F[at + k0 * plane:at + k1 * plane]
-
-    parts = []
-    for r in range(size):
+    elem = {np.dtype(np.float64): MPI.DOUBLE, np.dtype(np.float32): MPI.FLOAT}[F.dtype]
+    types, reqs, got = [], [], []
+    for r in range(size):  # planes of the other ranks' old blocks that come here
+        lo, hi = max(old_z[r][0], n0), min(old_z[r][1], n1)
+        if r == me or lo >= hi:
+            continue
+        t = elem.Create_vector(ncomp, (hi - lo) * plane, stride).Commit()
+        types.append(t)
+        at = spare + (lo - n0 + 1) * plane
+        reqs.append(comm.Irecv([F[at:], 1, t], source=r, tag=950))
+        got.append((lo, hi))
+    for r in range(size):  # planes of this rank's old block that go to other ranks
         lo, hi = max(o0, new_z[r][0]), min(o1, new_z[r][1])
         if r == me or lo >= hi:
-            parts.append(np.zeros(0, np.uint8))
             continue
-        buf = np.empty((ncomp, (hi - lo) * plane), F.dtype)
-        for c in range(ncomp):
-            buf[c] = block(c, lo - o0 + 1, hi - o0 + 1)
-        parts.append(buf.reshape(-1).view(np.uint8))
-    recv = []
-    for r in range(size):
-        lo, hi = max(old_z[r][0], n0), min(old_z[r][1], n1)
-        recv.append((lo, hi) if r != me and lo < hi else None)
-    got = _alltoallv(comm, parts, [0 if b is None else ncomp * (b[1] - b[0]) * plane * itemsize for b in recv])
+        t = elem.Create_vector(ncomp, (hi - lo) * plane, stride).Commit()
+        types.append(t)
+        reqs.append(comm.Isend([F[base + (lo - o0 + 1) * plane:], 1, t], dest=r, tag=950))
+    if reqs:
+        wait_yielding(reqs)
+    for t in types:
+        t.Free()
     lo, hi = max(o0, n0), min(o1, n1)
-    if lo < hi and o0 != n0:  # the planes that stay (overlapping copies: numpy buffers them)
+    if lo < hi and o0 != n0:  # the planes that stay
         for c in range(ncomp):
-            np.copyto(block(c, lo - n0 + 1, hi - n0 + 1), block(c, lo - o0 + 1, hi - o0 + 1))
-    for r, b in enumerate(recv):
-        if b is None:
-            continue
-        data = got[r].view(F.dtype).reshape(ncomp, -1)
+            at = base + c * stride
+            _move(F, at + (lo - n0 + 1) * plane, at + (lo - o0 + 1) * plane, (hi - lo) * plane)
+    for lo, hi in got:
         for c in range(ncomp):
-            block(c, b[0] - n0 + 1, b[1] - n0 + 1)[...] = data[c]
+            d, n = (lo - n0 + 1) * plane + c * stride, (hi - lo) * plane
+            F[base + d:base + d + n] = F[spare + d:spare + d + n]
+
+
+def _move(F, dst, src, n):
+    """F[dst:dst + n] = F[src:src + n] for overlapping ranges (memmove), in pieces that do
+    not overlap."""
+    step = abs(dst - src)
+    if step == 0:
+        return
+    pieces = range(0, n, step) if dst < src else reversed(range(0, n, step))
+    for k in pieces:
+        m = min(step, n - k)
+        F[dst + k:dst + k + m] = F[src + k:src + k + m]
 
 
 def _records(cols):

@@ -168,7 +168,7 @@ class Run:
             fl = self.fluid
             del state["fluid/f"]
             parity, plane = fl.parity, fl.shape[0] * fl.shape[1]
-            shift_planes(comm, fl.F, parity * Q * fl.GS, Q, fl.GS, plane,
+            shift_planes(comm, fl.F, parity * Q * fl.GS, (1 - parity) * Q * fl.GS, Q, fl.GS, plane,
                          [old.extent(old.coords_of(r))[2] for r in range(comm.Get_size())],
                          [new.extent(new.coords_of(r))[2] for r in range(comm.Get_size())])
         state = redistribute(comm, state, old, new, owners)
