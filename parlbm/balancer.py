@@ -49,6 +49,7 @@ FALLBACK_OVERHEAD = 3e-4                              # seconds per step and ran
 MIN_FLUID_WIDTH = 4  # planes: the ghost layer and the free surface's band stay inside a block
 MIN_GAIN = 0.97      # re-split only if the predicted imbalance drops below this times the current
 HORIZON = 20         # checks over which a re-split must pay for itself (at most: the run's end)
+LOOK_AHEAD = True    # cut for the load expected half-way through the next cuts' life (Balancer._ahead)
 # the kernels of new block shapes, before a compile was measured: 1.7-6 s for the two
 # stream-collide kernels of each rank's new block on the 2-core VM (2 ranks), by its load
 COMPILE_SECONDS = 4.0
@@ -154,6 +155,7 @@ class Balancer:
         self._seen = self._widths(run.grid.cuts)  # block widths whose kernels this process has
         self.initial_cuts = [list(c) for c in run.grid.cuts]  # the run's first (initial_cuts or equal)
         self._pending_cold = False
+        self._costs_seen = {}  # axis: (step, plane costs) at the last check (_ahead)
         self._mark()
 
     def attach(self):
@@ -258,6 +260,20 @@ class Balancer:
         planes = np.repeat(np.arange(p), np.diff(grid.cuts[axis]))
         return costs * factor[planes]
 
+    def _ahead(self, axis, step, costs):
+        """The plane costs along `axis` expected half-way through the life of the next cuts:
+        `costs` (now) moved on at the rate since the last check, for half as many steps as
+        the last cuts lasted (at most HORIZON / 2 checks, and not past the run's end), clipped
+        at zero. A front that moves at a steady pace then stays balanced about twice as long
+        per re-split. The same on every rank (the costs are global). Local."""
+        prev = self._costs_seen.get(axis)
+        self._costs_seen[axis] = (step, costs)
+        if prev is None or step <= prev[0] or not LOOK_AHEAD:
+            return costs
+        since = self.history[-1]["step"] if self.history else 0
+        lead = min(0.5 * (step - since), 0.5 * HORIZON * self.every, max(0, self.run.sim.stop_step - step))
+        return B.ahead(costs, prev[1], step - prev[0], lead)
+
     def min_width(self):
         """Planes every block keeps: the fluid's ghost layer and free-surface band, and the
         particles' ghost range (two bounding radii of the largest)."""
@@ -309,7 +325,7 @@ class Balancer:
             p = run.grid.dims[a]
             if p == 1:
                 continue
-            costs = self.plane_costs(a)
+            costs = self._ahead(a, step, self.plane_costs(a))
             if usable:
                 costs = self._corrected(costs, a, S / steps)
             zcap = run.grid.z_capacity if a == 2 else None

@@ -170,7 +170,7 @@ def time_case(case: str, n: int, precision: str, steps: int, comm=None) -> dict:
     return res
 
 
-BALANCE = "{ every = 100, threshold = 1.1 }"  # the balanced case's parallel.balance
+BALANCE = "{ every = 100, threshold = 1.15 }"  # the balanced case's parallel.balance (the default threshold)
 
 
 def time_balance(case: str, n: int, comm) -> dict:
