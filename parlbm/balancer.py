@@ -92,7 +92,8 @@ def initial_cuts(scene, comm, units, dims, zcap):
     from decomposition.cartesian import ProcessGrid, Subdomain
     from parlbm import boundaries
 
-    if scene.fluid is None or not scene.fluid.fill or scene.has_particles or all(int(d) == 1 for d in dims):
+    if (comm.Get_size() < 2 or isinstance(dims, str) or scene.fluid is None or not scene.fluid.fill
+            or scene.has_particles or all(int(d) == 1 for d in dims)):
         return None
     shape = tuple(int(n) for n in units.shape)
     equal = ProcessGrid(comm, shape, scene.domain.periodic, dims, None, z_capacity=zcap)

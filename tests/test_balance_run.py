@@ -76,3 +76,15 @@ def test_balanced_run_writes_what_the_static_one_writes(tmp_path):
     b = fields(os.path.join(str(tmp_path / "again_ref"), "snapshots", last))
     for k in a:
         assert np.array_equal(a[k], b[k]), k
+
+
+def test_balanced_scene_runs_on_one_rank():
+    """parallel.balance on one rank: nothing to balance, the equal (single) block."""
+    from mpi4py import MPI
+
+    from parlbm.runner import Run
+    from parlbm.scene import load_scene
+
+    run = Run(load_scene(SCENE, ["parallel.balance={every=10, threshold=1.1}"]), MPI.COMM_SELF, None, progress=False)
+    run.run(20)
+    assert run.grid.dims == (1, 1, 1) and run.grid.z_capacity is None and run.sim.step == 20
