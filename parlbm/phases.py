@@ -284,22 +284,52 @@ class FluidPhase(Phase):
         from parlbm.errors import InstabilityError
 
         run = self.run
-        rho, u = moments if moments is not None else self.fluid.moments()
-        speed = np.sqrt((u * u).sum(axis=-1))
-        bad = ~np.isfinite(rho) | ~np.isfinite(speed) | (speed > self.U_RUNAWAY)
         info = None
-        if bad.any():
-            i, j, k = (int(v) for v in np.argwhere(bad)[0])
+        bad_cell = self._runaway_cell() if moments is None else self._runaway_cell_of(*moments)
+        if bad_cell is not None:
+            (i, j, k), r, sp = bad_cell
             gi = [i + int(run.sub.start[0]), j + int(run.sub.start[1]), k + int(run.sub.start[2])]
             x = [(g + 0.5) * run.units.dx for g in gi]
             step = run.sim.step + 1
             info = (f"instability at step {step} (t = {run.units.time_si(step):.6g} s): "
-                    f"cell {tuple(gi)} at ({x[0]:.4g}, {x[1]:.4g}, {x[2]:.4g}) m has rho = {rho[i, j, k]:.6g}, "
-                    f"|u| = {speed[i, j, k]:.6g} (lattice; limit {self.U_RUNAWAY}): lower dt or increase the viscosity")
+                    f"cell {tuple(gi)} at ({x[0]:.4g}, {x[1]:.4g}, {x[2]:.4g}) m has rho = {r:.6g}, "
+                    f"|u| = {sp:.6g} (lattice; limit {self.U_RUNAWAY}): lower dt or increase the viscosity")
         infos = run.comm.allgather(info)
         first = next((m for m in infos if m is not None), None)
         if first is not None:
             raise InstabilityError(first)
+
+    def _runaway_cell_of(self, rho, u):
+        """((i, j, k) interior, rho, |u|) of the first cell (C order) of the moments `rho`, `u`
+        that is not finite or faster than U_RUNAWAY, or None. Local."""
+        speed = np.sqrt((u * u).sum(axis=-1))
+        bad = ~np.isfinite(rho) | ~np.isfinite(speed) | (speed > self.U_RUNAWAY)
+        if not bad.any():
+            return None
+        i, j, k = (int(v) for v in np.argwhere(bad)[0])
+        return (i, j, k), float(rho[i, j, k]), float(speed[i, j, k])
+
+    def _runaway_cell(self):
+        """_runaway_cell_of the fluid's moments, from the populations without storing them
+        (kernels.boundary.runaway_cells). Local."""
+        from parlbm.kernels import boundary as kb
+        from parlbm.lattice import Q
+
+        fl = self.fluid
+        nz = fl.shape[2]
+        if getattr(self, "_check_buf", None) is None or self._check_buf[0].size != nz:
+            self._check_buf = (np.full(nz, -1, np.int64), np.zeros(nz), np.zeros(nz))
+        first, rho_at, speed_at = self._check_buf
+        kb.runaway_cells(fl.F, fl.parity * Q * fl.GS, np.array(fl.shape), *fl.g, fl.flag, boundaries.FLUID,
+                         self.U_RUNAWAY, first, rho_at, speed_at)
+        inner = first[1:nz - 1]
+        hit = np.flatnonzero(inner >= 0)
+        if not hit.size:
+            return None
+        key = inner[hit]
+        k = int(hit[np.argmin(key)])  # the smallest (i, j), then the smallest k: C order of (i, j, k)
+        i, j = divmod(int(inner[k]), fl.shape[1] - 2)
+        return (i, j, k), float(rho_at[k + 1]), float(speed_at[k + 1])
 
     # -- what the run reads ----------------------------------------------------------------
     def active_cells(self) -> int:

@@ -346,3 +346,29 @@ def test_coupled_sphere_3_to_30_cells_across():
     sc = load_scene(os.path.join(REPO, "jobs", "scenes", "settling_sphere.toml"), ["particles.particle[0].diameter=0.003"])
     warned = [v.message for v in assess(LatticeParams.from_scene(sc), sc) if v.key == "particles"]
     assert warned and "under-resolved" in warned[0]
+
+
+def test_the_check_kernel_finds_the_cell_the_moments_give():
+    """The stability check reads the populations without storing the moments
+    (kernels.boundary.runaway_cells): on a dam break with a NaN, a fast fluid cell and a
+    fast interface cell planted in it, it reports the same first cell (C order of (i, j, k))
+    and values as the check on the stored moments, and nothing on the clean state."""
+    from parlbm.scene import load_scene
+
+    run = Run(load_scene(os.path.join(REPO, "tests", "scenes", "dambreak_small.toml")), COMM, None, progress=False)
+    run.run(30)
+    ph = run.fluid_phase
+    assert ph._runaway_cell() is None and ph._runaway_cell_of(*run.fluid.moments()) is None
+    fl = run.fluid
+    f = fl.copy(fl.parity)
+    flag = fl.flag
+    fluid = np.argwhere(flag[1:-1, 1:-1, 1:-1] == 1) + 1
+    iface = np.argwhere(flag[1:-1, 1:-1, 1:-1] == 2) + 1
+    picks = [tuple(fluid[len(fluid) // 2]), tuple(fluid[-1]), tuple(iface[len(iface) // 3])]
+    for n, (i, j, k) in enumerate(reversed(picks)):  # a NaN, then two fast cells (x momentum)
+        f[1, i, j, k] = np.nan if n == 0 else 0.5 * n
+        f[1, i - 1, j, k] = np.nan if n == 0 else 0.5 * n
+        want = ph._runaway_cell_of(*run.fluid.moments())
+        got = ph._runaway_cell()
+        assert want is not None and got[0] == want[0]
+        assert np.array_equal(np.array(got[1:]), np.array(want[1:]), equal_nan=True)

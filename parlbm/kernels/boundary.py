@@ -522,6 +522,59 @@ def pull_moments(F, base, shape, gx, gy, gz, flag, fluid, rho_out, u_out):
 
 
 @numba.njit(parallel=True, cache=True)
+def runaway_cells(F, base, shape, gx, gy, gz, flag, fluid, limit, first, rho_at, speed_at):
+    """The stability check of pull_moments' density and velocity without storing them: for
+    each interior plane k, the cell (i, j) first in (i, j) order whose rho or speed |u| is
+    not finite or whose speed exceeds `limit` (non-fluid, non-interface cells have rho = 0,
+    u = 0): first[k] = i (ny - 2) + j (interior indices), -1 if none; rho_at[k], speed_at[k]
+    its values. Returns nothing; the caller takes the plane with the smallest first."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    G = F.shape[0] // 38
+    sy = nx
+    sz = nx * ny
+    for k in numba.prange(1, nz - 1):
+        best = -1
+        br = 0.0
+        bs = 0.0
+        for j in range(1, ny - 1):
+            for i in range(1, nx - 1):
+                fl = flag[i, j, k]
+                if fl != fluid and fl != 2:
+                    continue
+                n = i + j * sy + k * sz
+                if fl == 2:
+                    rho, jx, jy, jz = cell_moments(F, base, G, n)
+                    ux = (jx - 0.5 * rho * gx) / rho
+                    uy = (jy - 0.5 * rho * gy) / rho
+                    uz = (jz - 0.5 * rho * gz) / rho
+                else:
+                    rho = 0.0
+                    jx = 0.0
+                    jy = 0.0
+                    jz = 0.0
+                    for q in range(19):
+                        fq = F[base + q * G + n - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)]
+                        rho += fq
+                        jx += fq * _C[q, 0]
+                        jy += fq * _C[q, 1]
+                        jz += fq * _C[q, 2]
+                    ux = (jx + 0.5 * rho * gx) / rho
+                    uy = (jy + 0.5 * rho * gy) / rho
+                    uz = (jz + 0.5 * rho * gz) / rho
+                speed = np.sqrt(ux * ux + uy * uy + uz * uz)
+                if np.isfinite(rho) and np.isfinite(speed) and not speed > limit:
+                    continue
+                key = (i - 1) * (ny - 2) + (j - 1)
+                if best < 0 or key < best:
+                    best = key
+                    br = rho
+                    bs = speed
+        first[k] = best
+        rho_at[k] = br
+        speed_at[k] = bs
+
+
+@numba.njit(parallel=True, cache=True)
 def set_equilibrium(F, base, shape, flag, fluid, rho, u):
     """Writes F copy at `base` = f_eq(rho, u) for fluid and interface (flag 2) cells of the
     ghosted block. rho (ghosted shape), u (ghosted shape + (3,))."""
