@@ -21,6 +21,10 @@ exchanges and in the DEM's particle exchanges left out (Run.compute_seconds). Th
 interval of a run (its first step loads or compiles the kernels) is not fitted, and the
 first two steps after a re-split (the same for the new block shapes) are not counted.
 
+The cuts are computed for the load expected half-way through their life (Balancer._ahead:
+the plane costs moved on at their rate since the last check, for half as many steps as the
+last cuts lasted), so that a front moving at a steady pace stays balanced longer.
+
 Before the cuts are computed, the plane costs of each slab are scaled towards its measured
 cost (Balancer._corrected, half-way in the logarithm): the fit sets how the cost is spread
 over the planes, the measurement corrects how much each slab costs.
