@@ -203,23 +203,33 @@ def flag_runs(flag, value, run_start, run_len):
     return n, cells
 
 
+@numba.njit(inline="always")
+def _plane_links(flag, nx, ny, k, off, out_x, out_q, n, write):
+    """The links (x, q) of interior plane k (see solid_link_counts) from index n of out_x,
+    out_q (written when `write`); returns the index after them."""
+    for j in range(1, ny - 1):
+        row = nx * (j + ny * k)
+        for i in range(1, nx - 1):
+            x = row + i
+            if flag[x] == SOLID:
+                continue
+            for q in range(1, 19):
+                if flag[x - off[q]] == SOLID:
+                    if write:
+                        out_x[n] = x
+                        out_q[n] = q
+                    n += 1
+    return n
+
+
 @numba.njit(parallel=True, cache=True)
 def solid_link_counts(flag, nx, ny, nz, off, counts):
     """counts[k] = the links (x, q) of interior plane k of a ghosted flag field (flat, x
     fastest): x a non-solid interior cell, q = 1..18 with x - off[q] solid. Returns their
     total."""
+    none = np.zeros(0, np.int64)
     for k in numba.prange(1, nz - 1):
-        n = 0
-        for j in range(1, ny - 1):
-            row = nx * (j + ny * k)
-            for i in range(1, nx - 1):
-                x = row + i
-                if flag[x] == SOLID:
-                    continue
-                for q in range(1, 19):
-                    if flag[x - off[q]] == SOLID:
-                        n += 1
-        counts[k] = n
+        counts[k] = _plane_links(flag, nx, ny, k, off, none, none, 0, False)
     total = 0
     for k in range(nz):
         total += counts[k]
@@ -234,18 +244,7 @@ def solid_links(flag, nx, ny, nz, off, counts, out_x, out_q):
     for k in range(nz):
         first[k + 1] = first[k] + counts[k]
     for k in numba.prange(1, nz - 1):
-        n = first[k]
-        for j in range(1, ny - 1):
-            row = nx * (j + ny * k)
-            for i in range(1, nx - 1):
-                x = row + i
-                if flag[x] == SOLID:
-                    continue
-                for q in range(1, 19):
-                    if flag[x - off[q]] == SOLID:
-                        out_x[n] = x
-                        out_q[n] = q
-                        n += 1
+        _plane_links(flag, nx, ny, k, off, out_x, out_q, first[k], True)
 
 
 @numba.njit(parallel=True, cache=True)
