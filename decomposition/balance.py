@@ -35,8 +35,9 @@ def plane_counts(codes, nkinds, axis, start, n):
     width = codes.shape[axis]
     out = np.zeros((int(n), int(nkinds)), np.int64)
     flat = np.moveaxis(codes, axis, 0).reshape(width, -1).astype(np.int64)
-    rows = np.repeat(np.arange(width, dtype=np.int64), flat.shape[1])
-    np.add.at(out, (rows + int(start), flat.ravel()), 1)
+    plane = np.arange(width, dtype=np.int64)[:, None] * int(nkinds)
+    got = np.bincount((flat + plane).ravel(), minlength=width * int(nkinds)).reshape(width, int(nkinds))
+    out[int(start):int(start) + width] = got
     return out
 
 

@@ -22,8 +22,9 @@ interval of a run (its first step loads or compiles the kernels) is not fitted, 
 first two steps after a re-split (the same for the new block shapes) are not counted.
 
 The cuts are computed for the load expected half-way through their life (Balancer._ahead:
-the plane costs moved on at their rate since the last check, for half as many steps as the
-last cuts lasted), so that a front moving at a steady pace stays balanced longer.
+the plane counts of each cell kind moved on at their rate since the last check, for half as
+many steps as the last cuts lasted), so that a front moving at a steady pace stays balanced
+longer.
 
 Before the cuts are computed, the plane costs of each slab are scaled towards its measured
 cost (Balancer._corrected, half-way in the logarithm): the fit sets how the cost is spread
@@ -160,7 +161,7 @@ class Balancer:
         self._seen = self._widths(run.grid.cuts)  # block widths whose kernels this process has
         self.initial_cuts = [list(c) for c in run.grid.cuts]  # the run's first (initial_cuts or equal)
         self._pending_cold = False
-        self._costs_seen = {}  # axis: (step, plane costs) at the last check (_ahead)
+        self._counts_seen = {}  # axis: (step, plane counts) at the last check (_ahead)
         self._mark()
 
     def attach(self):
@@ -196,9 +197,9 @@ class Balancer:
         run = self.run
         self._last = (run.sim.step, run.excluded_steps, run.compute_seconds, self._counts())
 
-    def plane_costs(self, axis):
-        """Predicted seconds per step of every plane of cells along `axis` (whole domain).
-        Collective."""
+    def plane_counts(self, axis):
+        """Cells of each kind and particles in every plane of cells along `axis` (whole
+        domain; (planes, kinds)). Collective."""
         run = self.run
         n = run.grid.global_shape[axis]
         codes = self._codes()
@@ -206,7 +207,12 @@ class Balancer:
         if codes is not None:
             local[:, :5] = B.plane_counts(codes, 5, axis, int(run.sub.start[axis]), n)
         local[:, 5] = B.item_plane_counts(self._positions(), 0.0, run.scene.domain.dx, axis, n)
-        return self.model.costs(B.global_plane_counts(run.comm, local))
+        return B.global_plane_counts(run.comm, local)
+
+    def plane_costs(self, axis):
+        """Predicted seconds per step of every plane of cells along `axis` (whole domain).
+        Collective."""
+        return self.model.costs(self.plane_counts(axis))
 
     def _widths(self, cuts):
         """The block widths that set the kernels' layout (kernels.codegen.layout): along x and
@@ -246,11 +252,11 @@ class Balancer:
         return " x ".join(str(int(n)) for n in self.run.sub.shape)
 
     def _corrected(self, costs, axis, per_step):
-        """Plane costs along `axis` scaled, slab by slab of the current cuts, so that each
-        slab's predicted cost is its measured one (`per_step`: seconds per step of each rank):
-        what the fitted weights miss (a kind of cell that costs more in one place than in
-        another, cache effects) is then corrected by the measurement itself, by half (the square
-        root of measured / predicted, kept within [1/4, 4])."""
+        """The factor of each plane along `axis` that scales `costs`, slab by slab of the
+        current cuts, so that each slab's predicted cost is its measured one (`per_step`:
+        seconds per step of each rank): what the fitted weights miss (a kind of cell that costs
+        more in one place than in another, cache effects) is then corrected by the measurement
+        itself, by half (the square root of measured / predicted, kept within [1/4, 4])."""
         grid = self.run.grid
         p = grid.dims[axis]
         others = grid.size // p
@@ -263,21 +269,20 @@ class Balancer:
         # measurement is noisy, and the full correction made the cuts swing back and forth
         factor[ok] = np.sqrt(np.clip(np.maximum(meas[ok], 0.0) / pred[ok], 1 / 16, 16.0))
         planes = np.repeat(np.arange(p), np.diff(grid.cuts[axis]))
-        return costs * factor[planes]
+        return factor[planes]
 
-    def _ahead(self, axis, step, costs):
-        """The plane costs along `axis` expected half-way through the life of the next cuts:
-        `costs` (now) moved on at the rate since the last check, for half as many steps as
-        the last cuts lasted (at most HORIZON / 2 checks, and not past the run's end), clipped
-        at zero. A front that moves at a steady pace then stays balanced about twice as long
-        per re-split. The same on every rank (the costs are global). Local."""
-        prev = self._costs_seen.get(axis)
-        self._costs_seen[axis] = (step, costs)
-        if prev is None or step <= prev[0] or not LOOK_AHEAD:
-            return costs
+    def _ahead(self, step, counts, earlier):
+        """The plane counts (cells of each kind) expected half-way through the life of the
+        next cuts: `counts` (now) moved on at their rate since `earlier` ((step, counts) of the
+        last check), for half as many steps as the last cuts lasted (at most HORIZON / 2 checks,
+        and not past the run's end), clipped at zero. Counts, not costs: the weights are refitted
+        at every check. A front that moves at a steady pace then stays balanced about twice as
+        long per re-split. The same on every rank (the counts are global). Local."""
+        if earlier is None or step <= earlier[0] or not LOOK_AHEAD:
+            return counts
         since = self.history[-1]["step"] if self.history else 0
         lead = min(0.5 * (step - since), 0.5 * HORIZON * self.every, max(0, self.run.sim.stop_step - step))
-        return B.ahead(costs, prev[1], step - prev[0], lead)
+        return B.ahead(counts, earlier[1], step - earlier[0], lead)
 
     def min_width(self):
         """Planes every block keeps: the fluid's ghost layer and free-surface band, and the
@@ -322,6 +327,9 @@ class Balancer:
         self.model.fit()
         self._mark()
         self._record()
+        # the plane counts of every split axis at every check: their rate (look-ahead)
+        earlier = self._counts_seen
+        self._counts_seen = {a: (step, self.plane_counts(a)) for a in range(3) if run.grid.dims[a] > 1}
         if not (self.force or measured > self.threshold):
             return None
         old = run.grid.cuts
@@ -330,9 +338,10 @@ class Balancer:
             p = run.grid.dims[a]
             if p == 1:
                 continue
-            costs = self._ahead(a, step, self.plane_costs(a))
-            if usable:
-                costs = self._corrected(costs, a, S / steps)
+            counts = self._counts_seen[a][1]
+            costs = self.model.costs(self._ahead(step, counts, earlier.get(a)))
+            if usable:  # the measurement corrects the costs of the current load
+                costs = costs * self._corrected(self.model.costs(counts), a, S / steps)
             zcap = run.grid.z_capacity if a == 2 else None
             cut = B.new_cuts(costs, p, min(self.min_width(), run.grid.global_shape[a] // p), zcap)
             new[a] = cut

@@ -64,14 +64,16 @@ class FreeSurface:
                                    != MPI.PROC_NULL for a in range(3) for h in (0, 1)])
         self.needs_mom = bool(self.mom_sides.any())
         nx, ny, nz = shape
-        self.run_start = np.zeros(nz * ny * (nx // 2 + 1), dtype=np.int64)  # see kf.runs_and_interface
-        self.run_len = np.zeros_like(self.run_start)
-        self.icells_buf = np.zeros(G, dtype=np.int64)
-        self.lone_buf = np.zeros(G, dtype=np.int64)  # interface cells interface_exchange_collide takes
-        self.joined_buf = np.zeros(G, dtype=np.int64)  # those in the fluid runs (interface_exchange)
-        self.ghosts_buf = np.zeros(G, dtype=np.int64)  # ghost interface cells
-        self.conv_buf = np.zeros(G, dtype=np.int64)  # interface cells marked to convert
-        self.band_buf = np.zeros(G, dtype=np.int64)
+        # outputs of the kernels, read only up to the counts they return: not zeroed (a
+        # re-split builds these again, and zeroing them cost more than the rest of the build)
+        self.run_start = np.empty(nz * ny * (nx // 2 + 1), dtype=np.int64)  # see kf.runs_and_interface
+        self.run_len = np.empty_like(self.run_start)
+        self.icells_buf = np.empty(G, dtype=np.int64)
+        self.lone_buf = np.empty(G, dtype=np.int64)  # interface cells interface_exchange_collide takes
+        self.joined_buf = np.empty(G, dtype=np.int64)  # those in the fluid runs (interface_exchange)
+        self.ghosts_buf = np.empty(G, dtype=np.int64)  # ghost interface cells
+        self.conv_buf = np.empty(G, dtype=np.int64)  # interface cells marked to convert
+        self.band_buf = np.empty(G, dtype=np.int64)
         self.band_mark = np.zeros(G, dtype=np.uint8)
         self.mark_new = np.zeros(G, dtype=np.uint8)  # scratch of kf.mark
         self.iclipped = np.zeros(0, dtype=np.int64)
