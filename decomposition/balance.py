@@ -214,14 +214,6 @@ def new_cuts(costs_per_plane, ranks_along_axis, min_width=1, max_width=None):
     return tuple(int(v) for v in best)
 
 
-def ahead(costs, earlier, steps_between, lead):
-    """Plane costs `lead` steps after now, moved on at the rate from `earlier` (the costs
-    `steps_between` steps ago) to `costs`, clipped at zero. Local."""
-    costs = np.asarray(costs, float)
-    rate = (costs - np.asarray(earlier, float)) / float(steps_between)
-    return np.maximum(costs + rate * float(lead), 0.0)
-
-
 def block_costs(costs_per_plane, cuts):
     """Cost of each block of `cuts` (sum of its planes)."""
     P = np.concatenate([[0.0], np.cumsum(np.asarray(costs_per_plane, float))])

@@ -21,11 +21,6 @@ exchanges and in the DEM's particle exchanges left out (Run.compute_seconds). Th
 interval of a run (its first step loads or compiles the kernels) is not fitted, and the
 first two steps after a re-split (the same for the new block shapes) are not counted.
 
-The cuts are computed for the load expected half-way through their life (Balancer._ahead:
-the plane counts of each cell kind moved on at their rate since the last check, for half as
-many steps as the last cuts lasted), so that a front moving at a steady pace stays balanced
-longer.
-
 Before the cuts are computed, the plane costs of each slab are scaled towards its measured
 cost (Balancer._corrected, half-way in the logarithm): the fit sets how the cost is spread
 over the planes, the measurement corrects how much each slab costs.
@@ -54,7 +49,6 @@ FALLBACK_OVERHEAD = 3e-4                              # seconds per step and ran
 MIN_FLUID_WIDTH = 4  # planes: the ghost layer and the free surface's band stay inside a block
 MIN_GAIN = 0.97      # re-split only if the predicted imbalance drops below this times the current
 HORIZON = 20         # checks over which a re-split must pay for itself (at most: the run's end)
-LOOK_AHEAD = True    # cut for the load expected half-way through the next cuts' life (Balancer._ahead)
 # the kernels of new block shapes, before a compile was measured: 1.7-6 s for the two
 # stream-collide kernels of each rank's new block on the 2-core VM (2 ranks), by its load
 COMPILE_SECONDS = 4.0
@@ -161,7 +155,6 @@ class Balancer:
         self._seen = self._widths(run.grid.cuts)  # block widths whose kernels this process has
         self.initial_cuts = [list(c) for c in run.grid.cuts]  # the run's first (initial_cuts or equal)
         self._pending_cold = False
-        self._counts_seen = {}  # axis: (step, plane counts) at the last check (_ahead)
         self._mark()
 
     def attach(self):
@@ -271,19 +264,6 @@ class Balancer:
         planes = np.repeat(np.arange(p), np.diff(grid.cuts[axis]))
         return factor[planes]
 
-    def _ahead(self, step, counts, earlier):
-        """The plane counts (cells of each kind) expected half-way through the life of the
-        next cuts: `counts` (now) moved on at their rate since `earlier` ((step, counts) of the
-        last check), for half as many steps as the last cuts lasted (at most HORIZON / 2 checks,
-        and not past the run's end), clipped at zero. Counts, not costs: the weights are refitted
-        at every check. A front that moves at a steady pace then stays balanced about twice as
-        long per re-split. The same on every rank (the counts are global). Local."""
-        if earlier is None or step <= earlier[0] or not LOOK_AHEAD:
-            return counts
-        since = self.history[-1]["step"] if self.history else 0
-        lead = min(0.5 * (step - since), 0.5 * HORIZON * self.every, max(0, self.run.sim.stop_step - step))
-        return B.ahead(counts, earlier[1], step - earlier[0], lead)
-
     def min_width(self):
         """Planes every block keeps: the fluid's ghost layer and free-surface band, and the
         particles' ghost range (two bounding radii of the largest)."""
@@ -327,9 +307,6 @@ class Balancer:
         self.model.fit()
         self._mark()
         self._record()
-        # the plane counts of every split axis at every check: their rate (look-ahead)
-        earlier = self._counts_seen
-        self._counts_seen = {a: (step, self.plane_counts(a)) for a in range(3) if run.grid.dims[a] > 1}
         if not (self.force or measured > self.threshold):
             return None
         old = run.grid.cuts
@@ -338,10 +315,9 @@ class Balancer:
             p = run.grid.dims[a]
             if p == 1:
                 continue
-            counts = self._counts_seen[a][1]
-            costs = self.model.costs(self._ahead(step, counts, earlier.get(a)))
-            if usable:  # the measurement corrects the costs of the current load
-                costs = costs * self._corrected(self.model.costs(counts), a, S / steps)
+            costs = self.plane_costs(a)
+            if usable:
+                costs = costs * self._corrected(costs, a, S / steps)
             zcap = run.grid.z_capacity if a == 2 else None
             cut = B.new_cuts(costs, p, min(self.min_width(), run.grid.global_shape[a] // p), zcap)
             new[a] = cut

@@ -132,17 +132,3 @@ def test_new_cuts_keep_blocks_within_the_capacity():
     with pytest.raises(ValueError):
         B.new_cuts(c, 2, 4, max_width=49)  # 100 planes do not fit two blocks of 49
 
-
-def test_ahead_moves_the_costs_on_at_their_pace():
-    """Plane costs falling towards the high end, the whole profile moving one plane per 10
-    steps: the costs 20 steps ahead are those of the profile 2 planes on (exact where they
-    change linearly in time), and so are the cuts; costs never go below zero."""
-    n = 40
-
-    def profile(t):
-        return 50.0 - np.arange(n) + t / 10
-
-    got = B.ahead(profile(100), profile(90), 10, 20)
-    assert np.allclose(got, profile(120), rtol=0, atol=1e-12)
-    assert B.new_cuts(got, 2) == B.new_cuts(profile(120), 2) != B.new_cuts(profile(100), 2)
-    assert B.ahead([1.0, 0.5], [0.0, 1.0], 1, 10).tolist() == [11.0, 0.0]
