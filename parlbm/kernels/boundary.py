@@ -474,6 +474,30 @@ def link_momentum(F, base, G, sx, sy, sz, link_x, link_q, links, flag, fs, rho_g
         out[t] = _link_momentum(F, base, G, sx, sy, sz, link_x[l], link_q[l], flag, fs, rho_gas)
 
 
+@numba.njit(inline="always")
+def _rho_u(F, base, G, n, fl, fluid, sy, sz, gx, gy, gz):
+    """Density and velocity of cell n with flag fl (pull_moments' rule): a fluid cell from
+    the populations streamed into it, u = (sum f c + rho g / 2) / rho; an interface cell
+    (flag 2) from its own post-collision populations, u = (sum f* c - rho g / 2) / rho (its
+    gas slots are stale); any other cell rho = 0, u = 0."""
+    if fl == 2:
+        rho, jx, jy, jz = cell_moments(F, base, G, n)
+        return rho, (jx - 0.5 * rho * gx) / rho, (jy - 0.5 * rho * gy) / rho, (jz - 0.5 * rho * gz) / rho
+    if fl != fluid:
+        return 0.0, 0.0, 0.0, 0.0
+    rho = 0.0
+    jx = 0.0
+    jy = 0.0
+    jz = 0.0
+    for q in range(19):
+        fq = F[base + q * G + n - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)]
+        rho += fq
+        jx += fq * _C[q, 0]
+        jy += fq * _C[q, 1]
+        jz += fq * _C[q, 2]
+    return rho, (jx + 0.5 * rho * gx) / rho, (jy + 0.5 * rho * gy) / rho, (jz + 0.5 * rho * gz) / rho
+
+
 @numba.njit(parallel=True, cache=True)
 def pull_moments(F, base, shape, gx, gy, gz, flag, fluid, rho_out, u_out):
     """Macroscopic density and velocity (Guo: u = (sum f c + rho g / 2) / rho) of the populations
@@ -483,41 +507,16 @@ def pull_moments(F, base, shape, gx, gy, gz, flag, fluid, rho_out, u_out):
     u = (sum f* c - rho g / 2) / rho."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     G = F.shape[0] // 38  # the copy stride (codegen.layout)
-    sx = 1
     sy = nx
     sz = nx * ny
     for k in numba.prange(1, nz - 1):
         for j in range(1, ny - 1):
             for i in range(1, nx - 1):
-                n = i * sx + j * sy + k * sz
-                fl = flag[i, j, k]
-                if fl == 2:  # interface: its own post-collision populations (gas slots are stale)
-                    rho, jx, jy, jz = cell_moments(F, base, G, n)
-                    rho_out[i - 1, j - 1, k - 1] = rho
-                    u_out[i - 1, j - 1, k - 1, 0] = (jx - 0.5 * rho * gx) / rho
-                    u_out[i - 1, j - 1, k - 1, 1] = (jy - 0.5 * rho * gy) / rho
-                    u_out[i - 1, j - 1, k - 1, 2] = (jz - 0.5 * rho * gz) / rho
-                    continue
-                if fl != fluid:
-                    rho_out[i - 1, j - 1, k - 1] = 0.0
-                    u_out[i - 1, j - 1, k - 1, 0] = 0.0
-                    u_out[i - 1, j - 1, k - 1, 1] = 0.0
-                    u_out[i - 1, j - 1, k - 1, 2] = 0.0
-                    continue
-                rho = 0.0
-                jx = 0.0
-                jy = 0.0
-                jz = 0.0
-                for q in range(19):
-                    fq = F[base + q * G + n - (_C[q, 0] * sx + _C[q, 1] * sy + _C[q, 2] * sz)]
-                    rho += fq
-                    jx += fq * _C[q, 0]
-                    jy += fq * _C[q, 1]
-                    jz += fq * _C[q, 2]
+                rho, ux, uy, uz = _rho_u(F, base, G, i + j * sy + k * sz, flag[i, j, k], fluid, sy, sz, gx, gy, gz)
                 rho_out[i - 1, j - 1, k - 1] = rho
-                u_out[i - 1, j - 1, k - 1, 0] = (jx + 0.5 * rho * gx) / rho
-                u_out[i - 1, j - 1, k - 1, 1] = (jy + 0.5 * rho * gy) / rho
-                u_out[i - 1, j - 1, k - 1, 2] = (jz + 0.5 * rho * gz) / rho
+                u_out[i - 1, j - 1, k - 1, 0] = ux
+                u_out[i - 1, j - 1, k - 1, 1] = uy
+                u_out[i - 1, j - 1, k - 1, 2] = uz
 
 
 @numba.njit(parallel=True, cache=True)
@@ -540,26 +539,7 @@ def runaway_cells(F, base, shape, gx, gy, gz, flag, fluid, limit, first, rho_at,
                 fl = flag[i, j, k]
                 if fl != fluid and fl != 2:
                     continue
-                n = i + j * sy + k * sz
-                if fl == 2:
-                    rho, jx, jy, jz = cell_moments(F, base, G, n)
-                    ux = (jx - 0.5 * rho * gx) / rho
-                    uy = (jy - 0.5 * rho * gy) / rho
-                    uz = (jz - 0.5 * rho * gz) / rho
-                else:
-                    rho = 0.0
-                    jx = 0.0
-                    jy = 0.0
-                    jz = 0.0
-                    for q in range(19):
-                        fq = F[base + q * G + n - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)]
-                        rho += fq
-                        jx += fq * _C[q, 0]
-                        jy += fq * _C[q, 1]
-                        jz += fq * _C[q, 2]
-                    ux = (jx + 0.5 * rho * gx) / rho
-                    uy = (jy + 0.5 * rho * gy) / rho
-                    uz = (jz + 0.5 * rho * gz) / rho
+                rho, ux, uy, uz = _rho_u(F, base, G, i + j * sy + k * sz, fl, fluid, sy, sz, gx, gy, gz)
                 speed = np.sqrt(ux * ux + uy * uy + uz * uz)
                 if np.isfinite(rho) and np.isfinite(speed) and not speed > limit:
                     continue
