@@ -82,15 +82,18 @@ class Coupling:
         G = self.G
         self.pid = np.full(G, -1, dtype=np.int32)
         self.stamp = np.zeros(G, dtype=np.int32)  # kernels.coupling.map_cells (int32: half the cache lines)
-        self.tcell = np.full(G, -1, dtype=np.int32)  # surface cell index of a particle cell (build_links)
+        self.mark = np.zeros(G, dtype=np.int32)  # kernels.coupling.touch_cells: cells whose links are made again
+        self.mark_epoch = 0
         self.epoch = 0
         self.cells = np.zeros(64, dtype=np.int64)
         self.n_cells = 0
         self._new = np.zeros(64, dtype=np.int64)
         self.surf = np.zeros(64, dtype=np.int64)  # the particle cells that can have links
-        self.surf_ijk = np.zeros((64, 3), dtype=np.int64)
-        self.surf_r = np.zeros((64, 3))
+        self.surf_r = np.zeros((64, 3))  # their centres relative to their particle's centre
+        self.tcell = np.zeros(G, dtype=np.int32)  # index of a surface cell in surf (kernels.coupling.map_cells)
         self.n_surf = 0
+        self._own = np.zeros(64, dtype=np.int64)  # the particle cells whose particle changed
+        self._touched = np.zeros(64, dtype=np.int64)  # scratch of touch_cells
         self._cov = np.zeros(64, dtype=np.int64)
         self._cov_p = np.zeros(64, dtype=np.int64)
         self._unc = np.zeros(64, dtype=np.int64)
@@ -103,9 +106,8 @@ class Coupling:
         self._img_o = np.zeros((16, 3))
         self._alloc_links(256)
         self.n_links = 0
-        self.links_built = self.links_remapped = 0  # maps that built the links, that re-pointed them
-        self._surf_prev = None  # the surface cells the links point at (a view of _prev_buf)
-        self._prev_buf = np.zeros(64, dtype=np.int64)
+        self.links_built = self.links_updated = 0  # maps that built all links, that made those of some cells
+        self._links_valid = False
         # refill densities: a scalar ghosted field (x fastest, as F) with its halo
         nx, ny, nz = (int(v) for v in self.dims)
         self.rho_flat = np.zeros(G)
@@ -197,10 +199,13 @@ class Coupling:
         return np.where(found, order[pos], -1).astype(np.int64)
 
     @staticmethod
-    def _grow(arr, n):
+    def _grow(arr, n, keep=0):
+        """arr, or a larger zeroed array (at least n rows) holding its first `keep` rows."""
         if arr.shape[0] >= n:
             return arr
-        return np.zeros((max(int(n), 2 * arr.shape[0]),) + arr.shape[1:], dtype=arr.dtype)
+        out = np.zeros((max(int(n), 2 * arr.shape[0]),) + arr.shape[1:], dtype=arr.dtype)
+        out[:keep] = arr[:keep]
+        return out
 
     # -- each step ---------------------------------------------------------------------
     def map(self, positions, orientations, velocities, omegas, shape_ids, radii, particle_ids=None) -> bool:
@@ -230,8 +235,8 @@ class Coupling:
         bound = int(np.sum((np.floor(2.0 * cr) + 2.0) ** 3)) + 1
         self._new = self._grow(self._new, bound)
         self.surf = self._grow(self.surf, bound)
-        self.surf_ijk = self._grow(self.surf_ijk, bound)
         self.surf_r = self._grow(self.surf_r, bound)
+        self._own = self._grow(self._own, bound)
         self._cov = self._grow(self._cov, bound)
         self._cov_p = self._grow(self._cov_p, bound)
         self._cov_f = self._grow(self._cov_f, bound)
@@ -243,8 +248,8 @@ class Coupling:
             self.epoch = 1
         n_new, self.n_surf, n_cov, n_unc, n_own = kc.map_cells(
             cx, cr, cp, co, self.lo, self.dims, self.flag_flat, self.pid, self.stamp, self.epoch, self.cells,
-            self.n_cells, self._new, self.surf, self.surf_ijk, self.surf_r, self._cov, self._cov_p, self._unc,
-            self._unc_p, self.fs, self._cov_f)
+            self.n_cells, self._new, self.surf, self.surf_r, self.tcell, self._cov, self._cov_p, self._unc,
+            self._unc_p, self.fs, self._cov_f, self._own)
         self.cells, self._new = self._new, self.cells
         self.n_cells, self.n_cov, self.n_unc = n_new, n_cov, n_unc
         if n_unc and prev_ids is not None and self.ids is not None and not np.array_equal(prev_ids, self.ids):
@@ -277,47 +282,71 @@ class Coupling:
         with np.errstate(invalid="ignore"):  # NaN in a run blowing up (the stability check stops it)
             self.book_cells_fixed += int(np.rint(self.unc_mass[:n_unc] * scale).astype(np.int64).sum()) - \
                 int(np.rint(self.cov_mass[:n_cov] * scale).astype(np.int64).sum())
-        # links: a link is a fluid cell, a direction and an index into the surface cells. When
-        # no cell changed its flag or particle, they are the last map's links, re-pointed at
-        # this map's surface cells where that list changed (kernels.coupling.remap_links);
-        # else they are built again
-        kept = n_cov + n_unc + n_own == 0 and self._surf_prev is not None
-        if kept and not (self._surf_prev.size == self.n_surf and np.array_equal(self._surf_prev, self.surf[:self.n_surf])):
-            kept = kc.remap_links(self.link_x, self.link_q, self.link_t, self.n_links, self.miss_t, self.miss_q,
-                                  self.n_miss, self._surf_prev, self.surf, self.n_surf, self.tcell, self.dims)
-            self.links_remapped += int(kept)
-        if not kept:
-            self.n_links = self._build_links()
+        # links: those of the cells next to a cell that changed its flag or particle are made
+        # again (kernels.coupling.drop_links, add_links), the others kept; all of them at the
+        # first map and when many cells changed (a build from the surface cells is cheaper)
+        changed = n_cov + n_unc + n_own
+        if not self._links_valid or 19 * changed > self.n_surf:
+            self._update_links((self.surf[:self.n_surf],), all_links=True)
             self.links_built += 1
-        self._prev_buf = self._grow(self._prev_buf, self.n_surf)
-        self._prev_buf[:self.n_surf] = self.surf[:self.n_surf]
-        self._surf_prev = self._prev_buf[:self.n_surf]
+            self._links_valid = True
+        elif changed:
+            self._update_links((self._cov[:n_cov], self._unc[:n_unc], self._own[:n_own]))
+            self.links_updated += 1
         return n_cov + n_unc > 0
 
-    def _alloc_links(self, cap, mcap=64, xcap=64):
-        self.link_x = np.zeros(cap, dtype=np.int64)
+    def _alloc_links(self, cap, mcap=64):
+        self.link_x = np.zeros(cap, dtype=np.int64)  # the moving links (kernels.coupling.add_links)
         self.link_q = np.zeros(cap, dtype=np.int8)
-        self.link_t = np.zeros(cap, dtype=np.int32)
-        self.miss_t = np.zeros(mcap, dtype=np.int32)  # the missing faces (kernels.coupling.build_links)
+        self._other_x, self._other_q = np.zeros(cap, np.int64), np.zeros(cap, np.int8)  # swapped with link_*
+        self._new_x, self._new_q = np.zeros(64, np.int64), np.zeros(64, np.int8)  # the links of touched cells
+        self.miss_y = np.zeros(mcap, dtype=np.int64)  # the missing faces
         self.miss_q = np.zeros(mcap, dtype=np.int8)
-        self.link_cells = np.zeros(xcap, dtype=np.int64)  # scratch of build_links: the links' fluid cells
         self.n_miss = 0
 
-    def _build_links(self):
-        args = (self.surf, self.surf_ijk, self.n_surf, self.flag_flat, self.pid, self.dims)
-        while True:  # a call that ran out of room may count short: again until everything fits
-            m, nm, nxc = kc.build_links(*args, self.link_x, self.link_q, self.link_t, self.miss_t, self.miss_q,
-                                        self.fs, self.tcell, self.link_cells)
-            if m <= self.link_x.shape[0] and nm <= self.miss_t.shape[0] and nxc <= self.link_cells.shape[0]:
+    def _update_links(self, seeds, all_links=False):
+        """Make again the links and missing faces of the cells `seeds` (arrays of flat cells)
+        and their neighbours, keeping the others (all_links: none kept), all in the order of
+        their fluid cells (kernels.coupling.touch_cells, add_links, merge_links). Local."""
+        seeds = np.concatenate(seeds) if len(seeds) > 1 else seeds[0]
+        if all_links:
+            self.n_links = self.n_miss = 0
+        while True:  # a list too short for the touched cells: mark again with a longer one
+            self.mark_epoch += 1
+            if self.mark_epoch >= 2 ** 31 - 1:
+                self.mark[:] = 0
+                self.mark_epoch = 1
+            nt, kept_miss = kc.touch_cells(seeds, len(seeds), self.dims, self.mark, self.mark_epoch, self._touched,
+                                           self.miss_y, self.miss_q, self.n_miss)
+            if nt <= self._touched.shape[0]:
                 break
-            self._alloc_links(max(m, 2 * self.link_x.shape[0]), max(nm, 2 * self.miss_t.shape[0]),
-                              max(nxc, 2 * self.link_cells.shape[0]))
-        self.n_miss = nm
-        return m
+            self._touched = self._grow(self._touched, nt)
+        touched = np.sort(self._touched[:nt])  # the new links in the order of their fluid cells
+        # a build of all links writes them into the other buffer, a partial one into _new_*
+        out_x, out_q = (self._other_x, self._other_q) if all_links else (self._new_x, self._new_q)
+        while True:  # a call that ran out of room counts what it needs: again with that room
+            m, nm = kc.add_links(touched, nt, self.flag_flat, self.pid, self.dims, self.fs, out_x, out_q, 0,
+                                 self.miss_y, self.miss_q, kept_miss)
+            if m <= out_x.shape[0] and nm <= self.miss_y.shape[0]:
+                break
+            out_x, out_q = self._grow(out_x, m), self._grow(out_q, m)
+            self.miss_y = self._grow(self.miss_y, nm, keep=kept_miss)
+            self.miss_q = self._grow(self.miss_q, nm, keep=kept_miss)
+        if all_links:
+            self._other_x, self._other_q = out_x, out_q
+            n = m
+        else:
+            self._new_x, self._new_q = out_x, out_q
+            self._other_x = self._grow(self._other_x, self.n_links + m)
+            self._other_q = self._grow(self._other_q, self.n_links + m)
+            n = kc.merge_links(self.link_x, self.link_q, self.n_links, out_x, out_q, m, touched, nt,
+                               self._other_x, self._other_q)
+        self.link_x, self._other_x = self._other_x, self.link_x
+        self.link_q, self._other_q = self._other_q, self.link_q
+        self.n_links, self.n_miss = n, nm
 
     def _link_args(self):
-        return (self.link_x, self.link_q, self.link_t, self.n_links, self.surf, self.surf_r, self.pid, self.pv,
-                self.pw)
+        return (self.link_x, self.link_q, self.n_links, self.tcell, self.surf_r, self.pid, self.pv, self.pw)
 
     def fill(self):
         """Write the moving bounce-back values into the particle slots of copy `parity`, after
@@ -331,7 +360,8 @@ class Coupling:
                                                   self.rho_wall, self.galilean, self.force, self.torque, self.acc_link,
                                                   self.acc_t, self.fs, self.flag_flat, self.rho_ref, self.fs_mass,
                                                   self.fs_phi)
-        kc.missing_faces(self.miss_t, self.miss_q, self.n_miss, self.surf, self.surf_r, self.pid, self.acc_link)
+        kc.missing_faces(self.miss_y, self.miss_q, self.n_miss, self.dims, self.lo, self.period, self.px, self.pid,
+                         self.acc_link)
         self.book_links += dm
         self.book_links_fixed += (int(hi) << 26) + int(lo)
         self.pending_fixed = (int(phi_) << 26) + int(plo)

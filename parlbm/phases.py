@@ -962,9 +962,9 @@ class CouplingPhase(Phase):
     def kernels(self):
         from parlbm.kernels import coupling as kc
 
-        return [], [kc.component_images, kc.map_cells, kc.build_links, kc.remap_links, kc.fill_and_force,
-                    kc.missing_faces, kc.covered_transfer, kc.neighbour_density, kc.refill, kc.lubrication_pairs,
-                    kc.lubrication_walls]\
+        return [], [kc.component_images, kc.map_cells, kc.touch_cells, kc.add_links, kc.merge_links,
+                    kc.fill_and_force, kc.missing_faces, kc.covered_transfer, kc.neighbour_density, kc.refill,
+                    kc.lubrication_pairs, kc.lubrication_walls]\
             + ([kc.classify_uncovered] if self.surface is not None else [])
 
     def info(self):

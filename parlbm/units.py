@@ -461,12 +461,13 @@ def particle_count(scene) -> int:
 def coupling_bytes(scene, dx, G, touch) -> int:
     """The coupling phase's arrays on a block of G ghosted cells that `touch` particles (and
     periodic images) cover cells of (parlbm.coupling.Coupling): a particle id, a stamp, a
-    density and a surface index per cell and the flags' flat copy (21 bytes per cell); the
-    cell, surface and covered lists, sized to the particles' bounding boxes of (d / dx + 2)^3
-    cells (88 bytes a cell of the bound; 60 on average, fitted on the coupled scenes); five
-    links of 13 bytes per surface cell and the links' fluid cells (8 bytes, about one per
-    surface cell, in a list that grows by doubling: 28 bytes, fitted). Within 10% on 1, 2 and
-    3 ranks (tests/test_memory.py)."""
+    density, a surface index and a mark per cell and the flags' flat copy (25 bytes per
+    cell); the cell, surface, covered and re-owned lists, sized to the particles' bounding
+    boxes of (d / dx + 2)^3 cells (72 bytes a cell of the bound; 45 on average, fitted on the
+    coupled scenes); five links of 9 bytes per surface cell in two buffers (the links are
+    merged from one into the other) and the touched cells of a build of all links (8 bytes,
+    about two per surface cell, in a list that grows by doubling: 10 bytes, fitted). Within
+    7% on 1, 2 and 3 ranks (tests/test_memory.py)."""
     P = scene.particles
     box = area = 0.0
     n = 0
@@ -482,7 +483,7 @@ def coupling_bytes(scene, dx, G, touch) -> int:
         n += 1
     n = max(n, 1)
     surface = touch * math.pi * (area / n) / dx ** 2
-    return int(21 * G + 60 * touch * box / n + (5 * 13 + 28) * surface)
+    return int(25 * G + 45 * touch * box / n + (5 * 18 + 10) * surface)
 
 
 def particle_rows(scene, cuts, dx) -> tuple[int, int]:

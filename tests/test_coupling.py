@@ -157,8 +157,8 @@ def test_block_edge_two_blocks():
         buf = [np.zeros(4000, np.int64) for _ in range(7)]
         # periodic y and z images are not needed here: the sphere stays inside along them
         kc.map_cells(x, r, np.array([0]), np.zeros((1, 3)), (sub.start - 1).astype(float), shape, flag, pid,
-                     np.zeros(G, np.int64), 1, buf[0], 0, buf[1], buf[2], np.zeros((4000, 3), np.int64),
-                     np.zeros((4000, 3)), *buf[3:], False, np.zeros(4000, np.uint8))
+                     np.zeros(G, np.int32), 1, buf[0], 0, buf[1], buf[2], np.zeros((4000, 3)), np.zeros(G, np.int32),
+                     *buf[3:], False, np.zeros(4000, np.uint8), np.zeros(4000, np.int64))
         return sub, flag.reshape(tuple(shape), order="F")
 
     one, f1 = mapped(0, 1)
@@ -400,7 +400,7 @@ def test_rows_renumbered_by_id_and_unwrapped_positions():
 
 
 def test_links_grouped_by_fluid_cell_and_particle():
-    """build_links gives every link (an interior liquid cell x, a direction q with x - c_q a
+    """add_links gives every link (an interior liquid cell x, a direction q with x - c_q a
     particle cell) once, grouped by (x, particle) with q ascending and the group's first link
     marked (fill_and_force rounds a group's sums once): against a brute-force enumeration, for
     two spheres 1.4 cells apart (fluid cells between them see both) and one across the
@@ -414,7 +414,7 @@ def test_links_grouped_by_fluid_cell_and_particle():
     cp.map(X, np.tile(ROT0, (n, 1)), np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n, np.int64),
            np.array([3.5, 3.5, 4.0]))
     m = cp.n_links
-    lx, lq, lt = cp.link_x[:m], cp.link_q[:m].astype(np.int64), cp.link_t[:m]
+    lx, lq = cp.link_x[:m], cp.link_q[:m].astype(np.int64)
     q = lq & kc.QMASK
     flag, pid = cp.flag_flat, cp.pid
     nx, ny, nz = (int(v) for v in cp.dims)
@@ -429,9 +429,11 @@ def test_links_grouped_by_fluid_cell_and_particle():
                     yc = x - (C[k][0] + C[k][1] * nx + C[k][2] * nx * ny)
                     if flag[yc] == PARTICLE:
                         expect.add((x, k, yc))
-    got = [(int(a), int(b), int(cp.surf[t])) for a, b, t in zip(lx, q, lt)]
+    off = np.array([C[k][0] + C[k][1] * nx + C[k][2] * nx * ny for k in range(19)])
+    ly = lx - off[q]
+    got = [(int(a), int(b), int(c)) for a, b, c in zip(lx, q, ly)]
     assert len(got) == len(set(got)) and set(got) == expect
-    p = pid[cp.surf[lt]]
+    p = pid[ly]
     first = lq != q
     new_group = np.ones(m, bool)
     new_group[1:] = (lx[1:] != lx[:-1]) | (p[1:] != p[:-1])

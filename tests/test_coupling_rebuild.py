@@ -11,6 +11,7 @@ from parlbm import boundaries
 from parlbm.flags import FLUID, PARTICLE, SOLID
 from parlbm.fluid import Fluid
 from parlbm.kernels import boundary as kb
+from parlbm.lattice import C
 
 
 def walled_table():
@@ -127,46 +128,57 @@ def test_particle_cells_leave_the_fluid_and_the_wall_forces_alone():
 
 
 def _link_groups(cp):
-    """The moving links as {(fluid cell, particle): [(q, surface cell), ...] in link order}
-    and the missing faces as a sorted list of (surface cell, q): flat cell indices, so that
-    links built from two lists of surface cells compare."""
+    """The moving links as {(fluid cell, particle): [q, ...] in link order} and the missing
+    faces as a sorted list of (particle cell, q): flat cell indices, so that links made in two
+    ways compare (the order of the groups in the list does not matter to the sums)."""
     from parlbm.kernels.coupling import FIRST, QMASK
 
     n = cp.n_links
-    x, q, t = cp.link_x[:n], cp.link_q[:n].astype(np.int64), cp.link_t[:n]
+    nx, ny = (int(v) for v in cp.dims[:2])
+    off = C[:, 0] + C[:, 1] * nx + C[:, 2] * nx * ny
+    x, q = cp.link_x[:n], cp.link_q[:n].astype(np.int64)
     groups, key = {}, None
     for l in range(n):
-        y = int(cp.surf[t[l]])
+        y = int(x[l] - off[q[l] & QMASK])
         if q[l] >= FIRST:
             key = (int(x[l]), int(cp.pid[y]))
             assert key not in groups  # a group is one run of links
             groups[key] = []
         assert key == (int(x[l]), int(cp.pid[y]))
-        groups[key].append((int(q[l] & QMASK), y))
-    missing = sorted((int(cp.surf[a]), int(b)) for a, b in zip(cp.miss_t[:cp.n_miss], cp.miss_q[:cp.n_miss]))
+        groups[key].append(int(q[l] & QMASK))
+    missing = sorted((int(a), int(b)) for a, b in zip(cp.miss_y[:cp.n_miss], cp.miss_q[:cp.n_miss]))
     return groups, missing
 
 
-def test_remapped_links_are_the_built_links():
-    """When no cell changed its flag or particle, the map re-points the last links at its new
-    list of surface cells (kernels.coupling.remap_links) instead of building them again: the
-    same links in the same groups (fluid cell, particle; directions in order) and the same
-    missing faces as a build from that list, in a 30% suspension of settling spheres (each
-    step that re-pointed them compared)."""
+def test_updated_links_are_the_built_links():
+    """At a map where cells changed their flag or particle, only the links and missing faces
+    of the cells next to them are made again (kernels.coupling.drop_links, add_links): the
+    same links in the same groups (fluid cell, particle; directions in order), in the same
+    order (that of the fluid cells), and the same missing faces as a build of all of them
+    from the surface cells, in a 30% suspension of
+    settling spheres (each step that updated them compared, and the fluid cells that hold
+    the links of two particles)."""
     from parlbm.bench import _coupled_scene
     from parlbm.runner import Run
 
     run = Run(_coupled_scene(0.3, "float64"), MPI.COMM_SELF, None, progress=False)
     cp = next(ph for ph in run.phases if ph.name == "coupling").cp
-    run.run(120)  # the grains start to settle: they move within their cells
+    run.run(256)  # the grains settle: their cells change at most steps from step ~260
     compared = 0
     for _ in range(12):
-        r0 = cp.links_remapped
+        u0 = cp.links_updated
         run.run(1)
-        if cp.links_remapped == r0:
+        if cp.links_updated == u0:
             continue
         got = _link_groups(cp)
-        cp.n_links = cp._build_links()
-        assert _link_groups(cp) == got
+        arrays = cp.link_x[:cp.n_links].copy(), cp.link_q[:cp.n_links].copy()
+        cp._update_links((cp.surf[:cp.n_surf],), all_links=True)
+        built = _link_groups(cp)
+        assert built == got
+        # in the same order too: that of the fluid cells
+        assert np.array_equal(cp.link_x[:cp.n_links], arrays[0]) and np.array_equal(cp.link_q[:cp.n_links], arrays[1])
+        assert np.all(np.diff(arrays[0]) >= 0)
         compared += 1
     assert compared >= 2
+    xs = [x for x, _ in built[0]]
+    assert len(xs) > len(set(xs))  # fluid cells between two grains: links to both

@@ -107,7 +107,7 @@ def component_images(cen, crad, cpar, m, px, period, lo, dims, out_c, out_r, out
 
 @numba.njit(cache=True)
 def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_old,
-              new_cells, surf_cells, surf_ijk, surf_r, cov_cells, cov_p, unc_cells, unc_p, fs, cov_f):
+              new_cells, surf_cells, surf_r, tcell, cov_cells, cov_p, unc_cells, unc_p, fs, cov_f, own_cells):
     """Mark the cells of the ghosted block whose centre lies strictly inside a component sphere.
 
     Reads: cx (m, 3) component centres (global lattice coordinates; periodic images are
@@ -119,19 +119,21 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
     map, -epoch for the cells it uncovered), new_cells (the particle cells now, in component
     order then k, j, i), surf_cells (those of them that may have a neighbour outside the
     particle: centre at least r - sqrt 2 from the centre of the component that took the
-    cell; deeper ones have all 18 neighbours inside that component) with their local (i, j,
-    k) in surf_ijk and their centre relative to the particle's centre in surf_r (the image the
-    component belongs to: no wrap needed), cov_cells/cov_p (cells
+    cell; deeper ones have all 18 neighbours inside that component) with their centre
+    relative to the particle's centre in surf_r (the image the component belongs to: no wrap
+    needed) and their index in surf_cells in tcell (G,) int32 (other cells' entries are left
+    as they are: fill_and_force reads those of the particle cells next to liquid cells, which
+    are surface cells), cov_cells/cov_p (cells
     that were FLUID, now PARTICLE, and their particle), unc_cells/unc_p (cells of the
-    previous map no sphere covers now, now FLUID, and the particle that left them). Returns
-    (n_new, n_surf, n_cov, n_unc, n_own), n_own the particle cells whose particle index
-    changed.
+    previous map no sphere covers now, now FLUID, and the particle that left them),
+    own_cells (the particle cells whose particle index changed). Returns (n_new, n_surf,
+    n_cov, n_unc, n_own).
 
     Only FLUID and PARTICLE cells are taken (walls, obstacles and, for now, free-surface
     interface and gas cells are left alone). A cell inside two components keeps the first
     (component order). Cost: the bounding box of each component plus the old cells.
-    Capacity: new_cells and cov_* must hold the sum of the components' box volumes (the
-    caller sizes them), unc_* n_old.
+    Capacity: new_cells, cov_* and own_cells must hold the sum of the components' box volumes
+    (the caller sizes them), unc_* n_old.
     """
     nx, ny, nz = shape[0], shape[1], shape[2]
     n_new = 0
@@ -171,12 +173,10 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
                     n_new += 1
                     if d2 >= deep2:
                         surf_cells[n_surf] = x
-                        surf_ijk[n_surf, 0] = i
-                        surf_ijk[n_surf, 1] = j
-                        surf_ijk[n_surf, 2] = k
                         surf_r[n_surf, 0] = dx + co[c, 0]
                         surf_r[n_surf, 1] = dy + co[c, 1]
                         surf_r[n_surf, 2] = dz + co[c, 2]
+                        tcell[x] = n_surf
                         n_surf += 1
                     if f != PARTICLE:
                         cov_cells[n_cov] = x
@@ -185,6 +185,7 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
                         n_cov += 1
                         flag[x] = PARTICLE
                     elif pid[x] != p:
+                        own_cells[n_own] = x
                         n_own += 1
                     pid[x] = p
     n_unc = 0
@@ -200,184 +201,249 @@ def map_cells(cx, cr, cp, co, lo, shape, flag, pid, stamp, epoch, old_cells, n_o
     return n_new, n_surf, n_cov, n_unc, n_own
 
 
-FIRST = 32  # added to link_q on the first link of a group (build_links)
+FIRST = 32  # added to link_q on the first link of a group (add_links)
 QMASK = 31
 
 
-@numba.njit(cache=True)
-def build_links(cells, cell_ijk, n_cells, flag, pid, shape, link_x, link_q, link_t, miss_t, miss_q, fs, tcell,
-                xbuf):
-    """Moving bounce-back links: for each particle cell y = cells[t] (the surface cells of
-    map_cells, with their local (i, j, k)) and direction q whose cell x = y + c_q is an
-    interior FLUID or INTERFACE cell (with a free surface, `fs`, also a GAS cell: the surface
-    moves past a particle without a change of its cells, and fill_and_force skips the links
-    of the cells that are gas at each step), the link (x, q, t): x pulls q from the particle
-    slot (q, y). A link is 13 bytes (x int64, q int8, t int32): the particle, lever arm and
-    wall velocity come from the cell t (link_geometry).
-
-    Order: by fluid cell x (in the order the surface cells reach them), then by particle,
-    then by q. So the links of one fluid cell and one particle (a group) are consecutive, in
-    a fixed order: fill_and_force sums them in floating point and rounds the sum to fixed
-    point once. A fluid cell is on one rank, so the sums do not depend on the decomposition.
-    The first link of a group has FIRST added to its q (q = link_q & QMASK).
-
-    Also the missing faces (t, q): y interior, x neither liquid nor a cell of y's particle
-    (pid): a wall, an obstacle or another particle the particle touches (see missing_faces).
-
-    tcell (G, int32, -1 where unset): scratch, left with tcell[cells[t]] = t and -1 at the
-    fluid cells of links (during the build: -2 - the mask of their links' directions). xbuf
-    (int64): scratch for the fluid cells. Writes the arrays up to their capacities; returns
-    the numbers of links, of missing faces and of fluid cells (more than a capacity: grow the
-    arrays and call again)."""
-    nx, ny, nz = shape[0], shape[1], shape[2]
-    cap = link_x.shape[0]
-    mcap = miss_t.shape[0]
-    xcap = xbuf.shape[0]
+@numba.njit(inline="always")
+def _offsets(nx, ny):
     off = np.empty(19, np.int64)
     for q in range(19):
         off[q] = _C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny
-    nm = 0
-    nxc = 0
-    for t in range(n_cells):
-        tcell[cells[t]] = t
-    for t in range(n_cells):
-        y = cells[t]
-        i0 = cell_ijk[t, 0]
-        j0 = cell_ijk[t, 1]
-        k0 = cell_ijk[t, 2]
-        ghost = i0 < 1 or i0 > nx - 2 or j0 < 1 or j0 > ny - 2 or k0 < 1 or k0 > nz - 2
-        # two cells or more inside the ghosted block's faces: every neighbour is interior
-        deep = 2 <= i0 <= nx - 3 and 2 <= j0 <= ny - 3 and 2 <= k0 <= nz - 3
-        pid_y = pid[y]
-        for q in range(1, 19):
-            if deep:
-                x = y + off[q]
-            else:
-                x = _neighbour(y, i0, j0, k0, q, nx, ny, nz, 0)
-                if x < 0:
-                    continue
-            f = flag[x]
-            if f == PARTICLE:
-                if pid[x] == pid_y or ghost:
-                    continue
-            elif f == FLUID or f == INTERFACE or (fs and f == GAS):
-                if not deep and _neighbour(y, i0, j0, k0, q, nx, ny, nz, 1) < 0:
-                    continue  # another block's link
-                v = tcell[x]
-                if v <= -2:  # collected: add the bit of q (reached once, from y = x - c_q)
-                    tcell[x] = v - (1 << q)
-                else:
-                    if nxc < xcap:
-                        xbuf[nxc] = x
-                        tcell[x] = -2 - (1 << q)
-                    nxc += 1
-                continue
-            elif ghost:
-                continue  # the face of a ghost cell: its owner's
-            if nm < mcap:
-                miss_t[nm] = t
-                miss_q[nm] = q
-            nm += 1
-    qs = np.empty(18, np.int64)  # one fluid cell's links: q, surface cell, particle
-    ts = np.empty(18, np.int64)
-    ps = np.empty(18, np.int64)
-    m = 0
-    for s in range(min(nxc, xcap)):
-        x = xbuf[s]
-        mask = -2 - np.int64(tcell[x])
-        tcell[x] = -1
-        n_here = 0
-        p_lo = np.int64(1 << 62)
-        p_hi = np.int64(-1)
-        for q in range(1, 19):
-            if not (mask >> q) & 1:
-                continue
-            y = x - off[q]
-            t = tcell[y]
-            p = np.int64(pid[y])
-            qs[n_here] = q
-            ts[n_here] = t
-            ps[n_here] = p
-            n_here += 1
-            p_lo = min(p_lo, p)
-            p_hi = max(p_hi, p)
-        p = p_lo
-        while n_here > 0:  # one particle at a time, the lowest index first, q ascending
-            first = FIRST
-            nxt = np.int64(1 << 62)
-            for u in range(n_here):
-                if ps[u] == p:
-                    if m < cap:
-                        link_x[m] = x
-                        link_q[m] = qs[u] | first
-                        link_t[m] = ts[u]
-                    first = 0
-                    m += 1
-                elif ps[u] > p:
-                    nxt = min(nxt, ps[u])
-            if p == p_hi:
-                break
-            p = nxt
-    return m, nm, nxc
-
-
-@numba.njit(cache=True)
-def remap_links(link_x, link_q, link_t, n_links, miss_t, miss_q, n_miss, old_cells, cells, n_cells, tcell, shape):
-    """Re-point the links and missing faces of build_links at a new list of surface cells
-    when no cell changed its flag or particle since the build (map_cells: no covered,
-    uncovered or re-owned cell), only the list: a particle moved within its cells, and cells
-    crossed the depth that makes them surface cells. A link's particle cell y = x - c_q and
-    a missing face's cell old_cells[t] are the same cells; their index into the new list
-    `cells` comes from tcell (written here: tcell[cells[t]] = t). The links' order and groups
-    stay; the fixed-point sums of fill_and_force do not depend on the order of the groups.
-    Returns False, leaving the arrays to a full build_links, when a cell is not in the new
-    list (a missing face's cell that became deep)."""
-    nx, ny = shape[0], shape[1]
-    off = np.empty(19, np.int64)
-    for q in range(19):
-        off[q] = _C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny
-    for t in range(n_cells):
-        tcell[cells[t]] = t
-    for l in range(n_links):
-        y = link_x[l] - off[np.int64(link_q[l]) & QMASK]
-        t = tcell[y]
-        if t < 0 or t >= n_cells or cells[t] != y:
-            return False
-        link_t[l] = t
-    for l in range(n_miss):
-        y = old_cells[miss_t[l]]
-        t = tcell[y]
-        if t < 0 or t >= n_cells or cells[t] != y:
-            return False
-        miss_t[l] = t
-    return True
-
-
-@numba.njit(cache=True)
-def missing_faces(miss_t, miss_q, n_miss, cells, cell_r, pid, acc):
-    """Add to acc (n, 2 NC; _acc_add) the sums over the missing faces (t, q) of build_links of
-    w_q c_q (components 6-8) and cell_r[t] x w_q c_q (9-11). Over a particle's closed surface
-    the faces' w_q c_q sum to zero, so these are the sums over its links of w_q c_qb and of
-    w_q r x c_qb (r the link midpoint's lever arm cell_r + c_q / 2; c_q x c_qb = 0), exactly
-    zero for a particle surrounded by liquid (Coupling.corrected)."""
-    for l in range(n_miss):
-        t = miss_t[l]
-        q = np.int64(miss_q[l])
-        p = pid[cells[t]]
-        w = _W[q]
-        cx = w * _C[q, 0]
-        cy = w * _C[q, 1]
-        cz = w * _C[q, 2]
-        _acc_force(acc, p, cx, cy, cz, cell_r[t, 0], cell_r[t, 1], cell_r[t, 2], 6)
+    return off
 
 
 @numba.njit(inline="always")
-def link_geometry(q, t, cells, cell_r, pid, pv, pw):
-    """(p, rx, ry, rz, ux, uy, uz) of a link of direction q from particle cell t: its particle
-    p = pid[cells[t]], the lever arm r = x_b - X = cell_r[t] + c_q / 2 of the link midpoint x_b
-    (half-way between the centres of the particle cell and the fluid cell) and the particle's
-    velocity u_b = v + omega x r there."""
-    p = pid[cells[t]]
+def _near(d, period, inv):
+    """_nearest with 1 / period given (0 on an axis that is not periodic): the same result
+    where |d| is not within rounding of half a period."""
+    return d - period * np.rint(d * inv)
+
+
+@numba.njit(inline="always")
+def _inverse(period):
+    """1 / period on the periodic axes, 0 on the others (for _near)."""
+    inv = np.zeros(3)
+    for a in range(3):
+        if period[a] > 0.0:
+            inv[a] = 1.0 / period[a]
+    return inv
+
+
+@numba.njit(inline="always")
+def _lever(x, nx, sxy, lo, period, inv, px, p):
+    """(rx, ry, rz): the centre of local cell x relative to the centre of particle p (nearest
+    periodic image; inv = _inverse(period)). The cell's (i, j, k) by floating-point division
+    (an integer division costs more than the rest of a group in fill_and_force): exact, the
+    quotients being at least 0.5 / sxy from an integer and the products' error below
+    2^-52 (x + 1) / sxy."""
+    k = np.int64((x + 0.5) * (1.0 / sxy))
+    r = x - k * sxy
+    j = np.int64((r + 0.5) * (1.0 / nx))
+    i = r - j * nx
+    return (_near(lo[0] + i + 0.5 - px[p, 0], period[0], inv[0]), _near(lo[1] + j + 0.5 - px[p, 1], period[1], inv[1]),
+            _near(lo[2] + k + 0.5 - px[p, 2], period[2], inv[2]))
+
+
+@numba.njit(inline="always")
+def _liquid(f, fs):
+    return f == FLUID or f == INTERFACE or (fs and f == GAS)
+
+
+@numba.njit(cache=True)
+def touch_cells(seeds, n_seeds, shape, mark, epoch, touched, miss_y, miss_q, n_miss):
+    """The first part of remaking links (add_links, merge_links): mark the cells whose links
+    or missing faces may have changed since they were made, the seed cells seeds[:n_seeds]
+    (cells that changed their flag or particle) and their 18 neighbours within the ghosted
+    block (mark[z] = epoch; mark int32 (G,) scratch, no cell holding epoch before), list them
+    in touched, and remove the missing faces of marked cells, keeping the others in their
+    order (in place). Returns (cells touched, faces kept); with more cells than touched holds,
+    the list is short and the faces are left: mark again with a new epoch and a larger list."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    sxy = nx * ny
+    cap = touched.shape[0]
+    nt = 0
+    for s in range(n_seeds):
+        y = seeds[s]
+        k = y // sxy
+        r = y - k * sxy
+        j = r // nx
+        i = r - j * nx
+        for q in range(19):
+            z = _neighbour(y, i, j, k, q, nx, ny, nz, 0) if q > 0 else y
+            if z >= 0 and mark[z] != epoch:
+                mark[z] = epoch
+                if nt < cap:
+                    touched[nt] = z
+                nt += 1
+    if nt > cap:
+        return nt, n_miss
+    u = 0
+    for l in range(n_miss):
+        if mark[miss_y[l]] != epoch:
+            miss_y[u] = miss_y[l]
+            miss_q[u] = miss_q[l]
+            u += 1
+    return nt, u
+
+
+@numba.njit(cache=True)
+def add_links(touched, n_touched, flag, pid, shape, fs, link_x, link_q, n_links, miss_y, miss_q, n_miss):
+    """Moving bounce-back links and missing faces of the cells touched[:n_touched] (after
+    touch_cells removed the faces they had), appended after the first n_links links and n_miss
+    faces.
+
+    Links: for an interior fluid cell x (FLUID or INTERFACE; with a free surface, `fs`, also
+    GAS: the surface moves past a particle without a change of its cells, and fill_and_force
+    skips the links of the cells that are gas at each step) and each direction q whose cell
+    y = x - c_q is a particle cell of this map (pid >= 0; it may be a ghost cell), the link
+    (x, q): x pulls q from the particle slot (q, y). A link is 9 bytes (x int64, q int8); its
+    particle is pid[y], its lever arm comes from the cells' positions (fill_and_force). The
+    links of one fluid cell are ordered by particle, then q: the links of one fluid cell and
+    one particle (a group) are consecutive, in a fixed order, and the first link of a group
+    has FIRST added to its q (q = link_q & QMASK). fill_and_force sums a group in floating
+    point and rounds the sum to fixed point once: a fluid cell is on one rank, so the sums
+    do not depend on the decomposition, nor on the order of the groups in the list.
+
+    Missing faces (y, q) of an interior particle cell y: x = y + c_q is neither a liquid cell
+    nor a cell of y's particle (a wall, an obstacle or another particle the particle
+    touches; see missing_faces).
+
+    Writes the arrays up to their capacities; returns the numbers of links and faces (more
+    than a capacity: grow the arrays, keeping the first n_links and n_miss, and call again)."""
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    off = _offsets(nx, ny)
+    sxy = nx * ny
+    cap = link_x.shape[0]
+    mcap = miss_y.shape[0]
+    m = n_links
+    nm = n_miss
+    qs = np.empty(18, np.int64)  # one fluid cell's links: q, particle
+    ps = np.empty(18, np.int64)
+    for s in range(n_touched):
+        x = touched[s]
+        k = x // sxy
+        r = x - k * sxy
+        j = r // nx
+        i = r - j * nx
+        if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
+            continue  # a ghost cell: its links and faces are its owner's
+        f = flag[x]
+        if _liquid(f, fs):
+            n_here = 0
+            p_lo = np.int64(1 << 62)
+            p_hi = np.int64(-1)
+            for q in range(1, 19):
+                p = np.int64(pid[x - off[q]])
+                if p < 0:
+                    continue
+                qs[n_here] = q
+                ps[n_here] = p
+                n_here += 1
+                p_lo = min(p_lo, p)
+                p_hi = max(p_hi, p)
+            p = p_lo
+            while n_here > 0:  # one particle at a time, the lowest index first, q ascending
+                first = FIRST
+                nxt = np.int64(1 << 62)
+                for u in range(n_here):
+                    if ps[u] == p:
+                        if m < cap:
+                            link_x[m] = x
+                            link_q[m] = qs[u] | first
+                        first = 0
+                        m += 1
+                    elif ps[u] > p:
+                        nxt = min(nxt, ps[u])
+                if p == p_hi:
+                    break
+                p = nxt
+        elif pid[x] >= 0:
+            for q in range(1, 19):
+                z = x + off[q]
+                g = flag[z]
+                if _liquid(g, fs) or (g == PARTICLE and pid[z] == pid[x]):
+                    continue
+                if nm < mcap:
+                    miss_y[nm] = x
+                    miss_q[nm] = q
+                nm += 1
+    return m, nm
+
+
+@numba.njit(cache=True)
+def merge_links(old_x, old_q, n_old, new_x, new_q, n_new, touched, n_touched, out_x, out_q):
+    """The links [0, n_old) of old_x, old_q without those of the fluid cells touched[:n_touched]
+    (ascending; touch_cells), merged with the new links [0, n_new) of those cells (add_links
+    on them in that order), into out_x, out_q (capacity n_old + n_new), ordered by fluid cell:
+    the order in which fill_and_force reads the populations of each direction from low to
+    high addresses (6% faster than the order in which the surface cells reach the fluid
+    cells, 30% suspension), and the same order as a build of all links. The old links
+    between touched cells are copied as blocks. Returns the number of links."""
+    a = 0  # next old link to copy
+    b = 0  # next new link
+    w = 0
+    for s in range(n_touched):
+        x = touched[s]
+        lo = a + np.searchsorted(old_x[a:n_old], x)  # the old links of x: [lo, hi)
+        hi = lo
+        while hi < n_old and old_x[hi] == x:
+            hi += 1
+        if lo > a:
+            out_x[w:w + lo - a] = old_x[a:lo]
+            out_q[w:w + lo - a] = old_q[a:lo]
+            w += lo - a
+        a = hi
+        while b < n_new and new_x[b] == x:
+            out_x[w] = x
+            out_q[w] = new_q[b]
+            b += 1
+            w += 1
+    if n_old > a:
+        out_x[w:w + n_old - a] = old_x[a:n_old]
+        out_q[w:w + n_old - a] = old_q[a:n_old]
+        w += n_old - a
+    return w
+
+
+@numba.njit(cache=True)
+def missing_faces(miss_y, miss_q, n_miss, shape, lo, period, px, pid, acc):
+    """Add to acc (n, 2 NC; _acc_add) the sums over the missing faces (y, q) of add_links of
+    w_q c_q (components 6-8) and r_y x w_q c_q (9-11), r_y the lever arm of cell y's centre.
+    Over a particle's closed surface the faces' w_q c_q sum to zero, so these are the sums
+    over its links of w_q c_qb and of w_q r x c_qb (r the link midpoint's lever arm
+    r_y + c_q / 2; c_q x c_qb = 0), exactly zero for a particle surrounded by liquid
+    (Coupling.corrected). The faces of one cell (consecutive, q ascending: add_links) are
+    summed in floating point and rounded once: a cell is on one rank, so the sums do not
+    depend on the decomposition."""
+    nx, ny = shape[0], shape[1]
+    inv = _inverse(period)
+    l = 0
+    while l < n_miss:
+        y = miss_y[l]
+        p = pid[y]
+        rx, ry, rz = _lever(y, nx, nx * ny, lo, period, inv, px, p)
+        sx = sy = sz = 0.0
+        while l < n_miss and miss_y[l] == y:
+            q = np.int64(miss_q[l])
+            w = _W[q]
+            sx += w * _C[q, 0]
+            sy += w * _C[q, 1]
+            sz += w * _C[q, 2]
+            l += 1
+        _acc_force(acc, p, sx, sy, sz, rx, ry, rz, 6)
+
+
+@numba.njit(inline="always")
+def link_geometry(q, x, shape, tcell, cell_r, pid, pv, pw):
+    """(p, rx, ry, rz, ux, uy, uz) of the link (x, q): its particle p = pid[y] (y = x - c_q),
+    the lever arm r = x_b - X = r_y + c_q / 2 of the link midpoint x_b (half-way between the
+    centres of the particle cell y and the fluid cell x; r_y = cell_r[tcell[y]], map_cells)
+    and the particle's velocity u_b = v + omega x r there."""
+    nx, ny = shape[0], shape[1]
+    y = x - (_C[q, 0] + _C[q, 1] * nx + _C[q, 2] * nx * ny)
+    p = pid[y]
+    t = tcell[y]
     rx = cell_r[t, 0] + 0.5 * _C[q, 0]
     ry = cell_r[t, 1] + 0.5 * _C[q, 1]
     rz = cell_r[t, 2] + 0.5 * _C[q, 2]
@@ -388,7 +454,7 @@ def link_geometry(q, t, cells, cell_r, pid, pv, pw):
 
 
 @numba.njit(cache=True)
-def fill_moving_links(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, rho_w):
+def fill_moving_links(F, base, G, shape, link_x, link_q, n_links, tcell, cell_r, pid, pv, pw, rho_w):
     """Moving bounce-back (Ladd 1994): the particle slot (q, x - c_q) of copy `base` gets
 
         f_q(x, t + 1) = f*_qb(x, t) + 6 w_q rho_w (c_q . u_b)
@@ -403,14 +469,14 @@ def fill_moving_links(F, base, G, shape, link_x, link_q, link_t, n_links, cells,
     for l in range(n_links):
         x = link_x[l]
         q = np.int64(link_q[l]) & QMASK
-        p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
+        p, rx, ry, rz, ux, uy, uz = link_geometry(q, x, shape, tcell, cell_r, pid, pv, pw)
         cu = _C[q, 0] * ux + _C[q, 1] * uy + _C[q, 2] * uz
         F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)] = F[base + _OPP[q] * G + x] + \
             6.0 * _W[q] * rho_w * cu
 
 
 @numba.njit(cache=True)
-def link_forces(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, galilean,
+def link_forces(F, base, G, shape, link_x, link_q, n_links, tcell, cell_r, pid, pv, pw, galilean,
                 force, torque):
     """Momentum exchange on the moving links, per particle: force (n, 3) and torque (n, 3),
     zeroed first, then accumulated in link order (deterministic on one rank).
@@ -432,7 +498,7 @@ def link_forces(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_
     for l in range(n_links):
         x = link_x[l]
         q = np.int64(link_q[l]) & QMASK
-        p, rx, ry, rz, ux, uy, uz = link_geometry(q, link_t[l], cells, cell_r, pid, pv, pw)
+        p, rx, ry, rz, ux, uy, uz = link_geometry(q, x, shape, tcell, cell_r, pid, pv, pw)
         fin = F[base + _OPP[q] * G + x]
         fout = F[base + q * G + x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)]
         _add_link(p, q, fin, fout, rx, ry, rz, ux, uy, uz, galilean, force, torque)
@@ -536,15 +602,15 @@ def _group_add(acc, p, fx, fy, fz, tx, ty, tz, s12, wh, wl):
 
 
 @numba.njit(cache=True, inline="always")
-def _fill_span(F, base, G, shape, link_x, link_q, link_t, l0, l1, cells, cell_r, pid, pv, pw, rho_w, galilean,
+def _fill_span(F, base, G, shape, link_x, link_q, l0, l1, tcell, cell_r, pid, pv, pw, rho_w, galilean,
                acc, fs, flag, rho_gas, fs_mass, fs_phi, out):
     """fill_and_force on the links l0..l1 - 1 (whole fluid cells): acc (n, 2 NC) gets their
-    sums (added), out (4,) the fixed-point mass sums (hi, lo, phi_, plo)."""
+    sums (added), out (4,) the fixed-point mass sums (hi, mlo, phi_, plo)."""
     nx, ny = shape[0], shape[1]
     sy = nx
     sz = nx * ny
     hi = np.int64(0)
-    lo = np.int64(0)
+    mlo = np.int64(0)
     phi_ = np.int64(0)
     plo = np.int64(0)
     scale = 2.0 ** MASS_EXP
@@ -590,7 +656,7 @@ def _fill_span(F, base, G, shape, link_x, link_q, link_t, l0, l1, cells, cell_r,
                 v = np.int64(np.rint(sd * scale))
                 h = v >> 26
                 hi += h
-                lo += v - (h << 26)
+                mlo += v - (h << 26)
                 if gf == FLUID:
                     phi_ += h
                     plo += v - (h << 26)
@@ -601,10 +667,11 @@ def _fill_span(F, base, G, shape, link_x, link_q, link_t, l0, l1, cells, cell_r,
             fx_ = flag[x] if fs else FLUID
             if fx_ == GAS:
                 continue  # its links too (gp stays -1)
-            # the group's particle, the lever arm R of the fluid cell's centre (that of the
-            # particle cell + c_q) and the particle's velocity there
-            t0 = link_t[l]
-            gx, gp, gf = x, np.int64(pid[cells[t0]]), fx_
+            # the group's particle (that of the particle cell y = x - c_q), the lever arm R of
+            # the fluid cell's centre (that of y + c_q) and the particle's velocity there
+            y = x - (_C[q, 0] + _C[q, 1] * sy + _C[q, 2] * sz)
+            t0 = tcell[y]
+            gx, gp, gf = x, np.int64(pid[y]), fx_
             Rx = cell_r[t0, 0] + _C[q, 0]
             Ry = cell_r[t0, 1] + _C[q, 1]
             Rz = cell_r[t0, 2] + _C[q, 2]
@@ -659,26 +726,27 @@ def _fill_span(F, base, G, shape, link_x, link_q, link_t, l0, l1, cells, cell_r,
         wh += WH[q]
         wl += WL[q]
     out[0] = hi
-    out[1] = lo
+    out[1] = mlo
     out[2] = phi_
     out[3] = plo
 
 
 @numba.njit(cache=True, parallel=True)
-def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, cell_r, pid, pv, pw, rho_w, galilean,
+def fill_and_force(F, base, G, shape, link_x, link_q, n_links, tcell, cell_r, pid, pv, pw, rho_w, galilean,
                    force, torque, acc, acc_t, fs, flag, rho_gas, fs_mass, fs_phi):
     """fill_moving_links and link_forces in one pass over the links (one visit of each link's
     two populations instead of two). The two cache lines of the link PREFETCH ahead are
-    asked for (kernels.prefetch).
+    asked for (kernels.prefetch). A link (x, q) of add_links; its particle cell y = x - c_q,
+    its lever arm from cell_r[tcell[y]] (map_cells).
 
-    acc (n, 2 NC) int64, zeroed first (acc_t (T, n, 2 NC): scratch, one per span; T spans): per particle, in fixed point (_acc_add), the sums over
-    its links of
+    acc (n, 2 NC) int64, zeroed first (acc_t (T, n, 2 NC): scratch, one per span; T spans):
+    per particle, in fixed point (_acc_add), the sums over its links of
       0-2   the momentum exchange dF (link_forces),
       3-5   its torque r x dF,
       12    (f_in + f_out) / 2,
       13    w_q,
     (6-11, w_q c_qb and w_q r x c_qb, come from the missing faces: missing_faces). The links
-    of one fluid cell and one particle (a group, build_links) are summed in floating point in
+    of one fluid cell and one particle (a group, add_links) are summed in floating point in
     q order, and each sum is rounded to fixed point once: integer sums are exact in any
     order and a fluid cell is on one rank, so the sums have the same bits on any
     decomposition. The group's particle, the lever arm R of its fluid cell and the
@@ -696,9 +764,9 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
     interface-interface link), is added to its tracked mass fs_mass[x] now (a fluid cell's
     mass is its populations': it gets its links' mass when it next streams).
 
-    Returns (dm, hi, lo, phi_, plo): (hi, lo) the mass the next streaming moves from the
+    Returns (dm, hi, mlo, phi_, plo): (hi, mlo) the mass the next streaming moves from the
     particles into the fluid through the links (the sum of slot value - f*_qb(x)) as a
-    fixed-point integer hi 2^26 + lo in units of 2^-MASS_EXP, each group's sum rounded; dm
+    fixed-point integer hi 2^26 + mlo in units of 2^-MASS_EXP, each group's sum rounded; dm
     the same as a float; (phi_, plo) that of the links of fluid cells (pending until the
     next streaming). Integer sums: the same on any number of threads."""
     T = acc_t.shape[0]
@@ -714,7 +782,7 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
     for c in numba.prange(T):
         acc_t[c] = 0
         if bounds[c + 1] > bounds[c]:
-            _fill_span(F, base, G, shape, link_x, link_q, link_t, bounds[c], bounds[c + 1], cells, cell_r, pid, pv,
+            _fill_span(F, base, G, shape, link_x, link_q, bounds[c], bounds[c + 1], tcell, cell_r, pid, pv,
                        pw, rho_w, galilean, acc_t[c], fs, flag, rho_gas, fs_mass, fs_phi, out[c])
     acc[:] = 0
     for c in range(T):
@@ -722,12 +790,12 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
             for k in range(2 * NC):
                 acc[p, k] += acc_t[c, p, k]
     hi = np.int64(0)
-    lo = np.int64(0)
+    mlo = np.int64(0)
     phi_ = np.int64(0)
     plo = np.int64(0)
     for c in range(T):
         hi += out[c, 0]
-        lo += out[c, 1]
+        mlo += out[c, 1]
         phi_ += out[c, 2]
         plo += out[c, 3]
     hs = 2.0 ** (26 - FORCE_EXP)
@@ -736,8 +804,8 @@ def fill_and_force(F, base, G, shape, link_x, link_q, link_t, n_links, cells, ce
         for k in range(3):
             force[p, k] = acc[p, k] * hs + acc[p, NC + k] * ls
             torque[p, k] = acc[p, 3 + k] * hs + acc[p, NC + 3 + k] * ls
-    dm = hi * 2.0 ** (26 - MASS_EXP) + lo * 2.0 ** -MASS_EXP
-    return dm, hi, lo, phi_, plo
+    dm = hi * 2.0 ** (26 - MASS_EXP) + mlo * 2.0 ** -MASS_EXP
+    return dm, hi, mlo, phi_, plo
 
 
 @numba.njit(cache=True)
