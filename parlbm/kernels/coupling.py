@@ -601,7 +601,7 @@ def _group_add(acc, p, fx, fy, fz, tx, ty, tz, s12, wh, wl):
     acc[p, NC + 13] += wl
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath={"contract"})
 def _fill_span(F, base, G, shape, link_x, link_q, l0, l1, tcell, cell_r, pid, pv, pw, rho_w, galilean,
                acc, fs, flag, rho_gas, fs_mass, fs_phi, out):
     """fill_and_force on the links l0..l1 - 1 (whole fluid cells): acc (n, 2 NC) gets their
@@ -731,7 +731,7 @@ def _fill_span(F, base, G, shape, link_x, link_q, l0, l1, tcell, cell_r, pid, pv
     out[3] = plo
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, fastmath={"contract"})
 def fill_and_force(F, base, G, shape, link_x, link_q, n_links, tcell, cell_r, pid, pv, pw, rho_w, galilean,
                    force, torque, acc, acc_t, fs, flag, rho_gas, fs_mass, fs_phi):
     """fill_moving_links and link_forces in one pass over the links (one visit of each link's
@@ -768,7 +768,11 @@ def fill_and_force(F, base, G, shape, link_x, link_q, n_links, tcell, cell_r, pi
     particles into the fluid through the links (the sum of slot value - f*_qb(x)) as a
     fixed-point integer hi 2^26 + mlo in units of 2^-MASS_EXP, each group's sum rounded; dm
     the same as a float; (phi_, plo) that of the links of fluid cells (pending until the
-    next streaming). Integer sums: the same on any number of threads."""
+    next streaming). Integer sums: the same on any number of threads.
+
+    Compiled with floating-point contraction (fused multiply-adds, decided once for the one
+    loop every span runs: the same bits on any rank and thread count; 10% faster on the
+    2-core VM, 30% suspension)."""
     T = acc_t.shape[0]
     bounds = np.empty(T + 1, np.int64)  # spans of whole fluid cells
     bounds[0] = 0
