@@ -113,6 +113,7 @@ class Coupling:
         self.rho_flat = np.zeros(G)
         self._rho_view = self.rho_flat.reshape((1, nz, ny, nx)).transpose(0, 3, 2, 1)
         self.halo_rho = HaloExchange(sub, self._rho_view)
+        self._alone = sub.grid.size == 1  # the only rank: its halo exchanges are copies within the block
         self.np = 0
         self.ids = None
         self.px = np.zeros((0, 3))
@@ -268,7 +269,8 @@ class Coupling:
         # uncovered cells: neighbour densities, their ghosts, refill
         kc.neighbour_density(fl.F, base, self.GS, self.dims, self._unc, n_unc, self.flag_flat, self.stamp,
                              self.epoch, self.rho_flat)
-        self.halo_rho.exchange()
+        if n_unc or not self._alone:  # alone, a map without uncovered cells reads no ghost
+            self.halo_rho.exchange()
         self.unc_mass = self._grow(self.unc_mass, n_unc)
         kc.refill(fl.F, base, self.GS, self.dims, self.lo, self.period, self._unc, self._unc_p, n_unc,
                   self.flag_flat, self.stamp, self.epoch, self.rho_flat, self.px, self.pv, self.pw,
