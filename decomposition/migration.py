@@ -61,6 +61,11 @@ class Migrator:
                     shift[a] = -self.length[a]
             self.links.append((d, int(r), shift))
         self.peers = sorted({r for _, r, _ in self.links if r != grid.rank})
+        # the faces a ghost for each link must be near: bit 2a for the low face of axis a,
+        # 2a + 1 for the high one (_ghost_plan); the links' shifts as one array
+        self._need = np.array([sum(1 << (2 * a + (d[a] > 0)) for a in range(3) if d[a]) for d, _, _ in self.links],
+                              np.int64)
+        self._shifts = np.array([shift for _, _, shift in self.links], np.float64).reshape(-1, 3)
         self.bytes_sent = 0
 
     def wrap(self, x):
@@ -129,17 +134,10 @@ class Migrator:
         if np.any(width > lim):
             raise ValueError(f"ghost width {width:g} m exceeds a block size {lim.min():g} m: use fewer ranks, "
                              "another process grid or smaller particles")
-        near = [(x[:, a] < self.lo[a] + width, x[:, a] >= self.hi[a] - width) for a in range(3)]
-        anyn = near[0][0] | near[0][1] | near[1][0] | near[1][1] | near[2][0] | near[2][1]
-        rows = np.flatnonzero(anyn)
-        near = [(lo[rows], hi[rows]) for lo, hi in near]
-        masks = []
-        for d, _, _ in self.links:
-            m = np.ones(len(rows), bool)
-            for a in range(3):
-                if d[a]:
-                    m &= near[a][0] if d[a] < 0 else near[a][1]
-            masks.append(m)
+        code = ((x < self.lo + width) * np.array([1, 4, 16])).sum(1) + \
+            ((x >= self.hi - width) * np.array([2, 8, 32])).sum(1)  # the faces each row is near
+        rows = np.flatnonzero(code)
+        masks = (code[rows][None, :] & self._need[:, None]) == self._need[:, None]  # (links, rows)
         return rows, masks
 
     def ghosts(self, x, width, pack):
@@ -177,12 +175,10 @@ class Migrator:
         if self.peers:
             raise RuntimeError("self_ghosts is for a rank without neighbours: use ghosts()")
         rows, masks = self._ghost_plan(x, width)
-        sel = [rows[m] for m in masks]
-        take = np.concatenate(sel) if sel else np.zeros(0, np.int64)
-        shifts = np.concatenate([np.broadcast_to(np.asarray(shift, np.float64), (len(r), 3))
-                                 for (_, _, shift), r in zip(self.links, sel)]) if sel else np.zeros((0, 3))
+        link, at = np.nonzero(masks)  # link by link, rows in order
+        take = rows[at]
         self.ghost_source = np.full(len(take), self.grid.rank, np.int64)
-        return take, shifts
+        return take, self._shifts[link]
 
     def return_sums(self, owned_ids, owned_rows, owned_terms, ghost_ids, ghost_rows, ghost_terms):
         """Per-particle sums of terms accumulated on the owners and on their ghosts (the
