@@ -260,15 +260,11 @@ def touch_cells(seeds, n_seeds, shape, mark, epoch, touched, miss_y, miss_q, n_m
     order (in place). Returns (cells touched, faces kept); with more cells than touched holds,
     the list is short and the faces are left: mark again with a new epoch and a larger list."""
     nx, ny, nz = shape[0], shape[1], shape[2]
-    sxy = nx * ny
     cap = touched.shape[0]
     nt = 0
     for s in range(n_seeds):
         y = seeds[s]
-        k = y // sxy
-        r = y - k * sxy
-        j = r // nx
-        i = r - j * nx
+        i, j, k = _cell_ijk(y, nx, ny)
         for q in range(19):
             z = _neighbour(y, i, j, k, q, nx, ny, nz, 0) if q > 0 else y
             if z >= 0 and mark[z] != epoch:
@@ -313,7 +309,6 @@ def add_links(touched, n_touched, flag, pid, shape, fs, link_x, link_q, n_links,
     than a capacity: grow the arrays, keeping the first n_links and n_miss, and call again)."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     off = _offsets(nx, ny)
-    sxy = nx * ny
     cap = link_x.shape[0]
     mcap = miss_y.shape[0]
     m = n_links
@@ -322,10 +317,7 @@ def add_links(touched, n_touched, flag, pid, shape, fs, link_x, link_q, n_links,
     ps = np.empty(18, np.int64)
     for s in range(n_touched):
         x = touched[s]
-        k = x // sxy
-        r = x - k * sxy
-        j = r // nx
-        i = r - j * nx
+        i, j, k = _cell_ijk(x, nx, ny)
         if i < 1 or i > nx - 2 or j < 1 or j > ny - 2 or k < 1 or k > nz - 2:
             continue  # a ghost cell: its links and faces are its owner's
         f = flag[x]
