@@ -285,8 +285,9 @@ class Coupling:
             self.book_cells_fixed += int(np.rint(self.unc_mass[:n_unc] * scale).astype(np.int64).sum()) - \
                 int(np.rint(self.cov_mass[:n_cov] * scale).astype(np.int64).sum())
         # links: those of the cells next to a cell that changed its flag or particle are made
-        # again (kernels.coupling.drop_links, add_links), the others kept; all of them at the
-        # first map and when many cells changed (a build from the surface cells is cheaper)
+        # again (kernels.coupling.touch_cells, add_links, merge_links), the others kept; all of
+        # them at the first map and when many cells changed (a build from the surface cells is
+        # cheaper)
         changed = n_cov + n_unc + n_own
         if not self._links_valid or 19 * changed > self.n_surf:
             self._update_links((self.surf[:self.n_surf],), all_links=True)

@@ -214,15 +214,8 @@ def _offsets(nx, ny):
 
 
 @numba.njit(inline="always")
-def _near(d, period, inv):
-    """_nearest with 1 / period given (0 on an axis that is not periodic): the same result
-    where |d| is not within rounding of half a period."""
-    return d - period * np.rint(d * inv)
-
-
-@numba.njit(inline="always")
 def _inverse(period):
-    """1 / period on the periodic axes, 0 on the others (for _near)."""
+    """1 / period on the periodic axes, 0 on the others (for _lever)."""
     inv = np.zeros(3)
     for a in range(3):
         if period[a] > 0.0:
@@ -241,8 +234,13 @@ def _lever(x, nx, sxy, lo, period, inv, px, p):
     r = x - k * sxy
     j = np.int64((r + 0.5) * (1.0 / nx))
     i = r - j * nx
-    return (_near(lo[0] + i + 0.5 - px[p, 0], period[0], inv[0]), _near(lo[1] + j + 0.5 - px[p, 1], period[1], inv[1]),
-            _near(lo[2] + k + 0.5 - px[p, 2], period[2], inv[2]))
+    dx = lo[0] + i + 0.5 - px[p, 0]
+    dy = lo[1] + j + 0.5 - px[p, 1]
+    dz = lo[2] + k + 0.5 - px[p, 2]
+    # _nearest with 1 / period given (0 off the periodic axes): the same where |d| is not
+    # within rounding of half a period
+    return (dx - period[0] * np.rint(dx * inv[0]), dy - period[1] * np.rint(dy * inv[1]),
+            dz - period[2] * np.rint(dz * inv[2]))
 
 
 @numba.njit(inline="always")
