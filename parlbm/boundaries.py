@@ -122,7 +122,12 @@ def run_chunks(run_len, nchunks=64):
 class Links:
     """Boundary links (fluid cell x, direction q pulled from the solid cell x - c_q)."""
 
-    def __init__(self, flag, bid, table: BoundaryTable):
+    def __init__(self, flag, bid, table: BoundaryTable, reuse=None):
+        """`reuse`: (links, shift): the Links of a block with the same x and y extents whose
+        plane k + shift is this block's plane k (a z re-split); the links of the interior
+        planes both blocks have are taken from it (they depend only on the static solids of
+        the planes k - 1 .. k + 1, which both blocks flag alike), those of the others found
+        in the flags. The same arrays as a build from the flags alone."""
         self.sx, self.sy, self.sz = cell_strides(flag.shape)
         self.shape = tuple(int(v) for v in flag.shape)
         # Every non-solid interior cell gets its links (gas cells too: a free surface may
@@ -131,14 +136,20 @@ class Links:
         # where the particles are. fill and the forces skip the links of cells that are not
         # fluid or interface now.
         flat_flag = flag.ravel(order="F")
-        nx, ny, nz = self.shape
+        nz = self.shape[2]
         self.off = (C[:, 0] * self.sx + C[:, 1] * self.sy + C[:, 2] * self.sz).astype(np.int64)
-        counts = np.zeros(nz, np.int64)
-        n = kb.solid_link_counts(flat_flag, nx, ny, nz, self.off, counts)
-        self.x, self.q = np.empty(n, np.int64), np.empty(n, np.int64)
-        kb.solid_links(flat_flag, nx, ny, nz, self.off, counts, self.x, self.q)  # cell order, then direction
-        self.bid = np.empty(n, np.int64)
-        kb.link_bids(self.x, self.q, self.off, bid.ravel(order="F"), self.bid)
+        flat_bid = bid.ravel(order="F")
+        kept = self._kept_planes(reuse)
+        if kept is None:
+            self.x, self.q, self.bid = self._found(flat_flag, flat_bid, 1, nz - 1)
+        else:  # cell order, then direction: the planes below the kept ones, those, the planes above
+            old, shift, ka, kb_ = kept
+            lo, hi = np.searchsorted(old.x, [(ka + shift) * self.sz, (kb_ + shift) * self.sz])
+            parts = [self._found(flat_flag, flat_bid, 1, ka),
+                     (old.x[lo:hi] - shift * self.sz, old.q[lo:hi], old.bid[lo:hi]),
+                     self._found(flat_flag, flat_bid, kb_, nz - 1)]
+            self.x, self.q, self.bid = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        n = self.x.size
         self.kind = table.kind[self.bid]
         # fill(): the no-slip links as runs of consecutive link cells per direction (a copy
         # each, kernels.boundary.fill_no_slip_runs), the other kinds per cell (fill_links).
@@ -178,6 +189,28 @@ class Links:
         open_bid = face & (((table.kind == kb.VELOCITY) & normal_u) | (table.kind == kb.PRESSURE)
                            | (table.kind == kb.OUTFLOW))
         self.open = (np.flatnonzero(open_bid[self.bid]) if open_bid.any() else np.zeros(0)).astype(np.int64)
+
+    def _kept_planes(self, reuse):
+        """(old links, shift, ka, kb): this block's interior planes ka <= k < kb are interior
+        planes of the block of `reuse`; None without reuse, or without such planes."""
+        if reuse is None:
+            return None
+        old, shift = reuse
+        if old.shape[:2] != self.shape[:2]:
+            return None
+        ka, kb_ = max(1, 1 - shift), min(self.shape[2] - 1, old.shape[2] - 1 - shift)
+        return (old, int(shift), ka, kb_) if ka < kb_ else None
+
+    def _found(self, flat_flag, flat_bid, k0, k1):
+        """(x, q, bid) of the links of the interior planes k0 <= k < k1, from the flags."""
+        nx, ny, nz = self.shape
+        counts = np.zeros(nz, np.int64)
+        n = kb.solid_link_counts(flat_flag, nx, ny, nz, self.off, counts, k0, k1) if k0 < k1 else 0
+        x, q, b = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+        if n:
+            kb.solid_links(flat_flag, nx, ny, nz, self.off, counts, x, q, k0, k1)  # cell order, then direction
+            kb.link_bids(x, q, self.off, flat_bid, b)
+        return x, q, b
 
     def __len__(self):
         return int(self.x.size)

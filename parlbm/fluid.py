@@ -71,12 +71,14 @@ class Fluid:
     LAP_PREPARE = "fluid: halo exchange, wall links"
 
     def __init__(self, sub, flag, bid, table, tau, collision="trt", gravity=(0.0, 0.0, 0.0),
-                 dtype=np.float64, magic=TRT_MAGIC, rheology=None, buffer=None):
+                 dtype=np.float64, magic=TRT_MAGIC, rheology=None, buffer=None, links=None):
         """`rheology`: a parlbm.rheology.Rheology (the local relaxation time of the rheology /
         LES phase, parlbm.rheology.LocalTau) or None (one tau, ConstantTau). `buffer`: an
         array to hold the populations when it has their size and dtype (a re-split passes the
         last block's: its pages are mapped already; what it holds is overwritten by the state
-        loaded next), else they get a new one."""
+        loaded next), else they get a new one. `links`: the wall links of the last block and
+        its plane shift, whose links of planes both blocks have are taken (boundaries.Links'
+        `reuse`)."""
         self.sub = sub
         self.shape = tuple(sub.ghosted_shape)
         self.G = int(np.prod(self.shape))  # cells of the ghosted block
@@ -97,6 +99,11 @@ class Fluid:
             self.F = buffer
         else:
             self.F = np.zeros(size, dtype=self.dtype)
+            if self.GS > self.G:
+                # touched now, not when a re-split first moves planes into the capacity
+                # (page faults: 72 of the first re-split's 138 ms on the dam break of
+                # `parlbm bench --only balance_on`); the memory is the run's in any case
+                self.F.fill(0.0)
         # lattice mass that came in through open faces (this rank), an exact integer in units
         # of 2^-kernels.boundary.INFLOW_EXP (Links.inflow): rank-invariant sums
         self.boundary_inflow = 0
@@ -115,7 +122,7 @@ class Fluid:
         self.kernels = self.relax.kernels
         self.halos = [HaloExchange(sub, self.copy(p), stencil=C) for p in (0, 1)]
         self.wrap = NO_WRAP  # the axes whose periodic images the kernels write (kernel_wrap)
-        self.rebuild()
+        self.rebuild(links)
         self.forces = np.zeros((len(table.kind), 3))
 
     # the rheology phase's arrays, by the names the tests and the free surface use
@@ -123,11 +130,11 @@ class Fluid:
     clipped = property(lambda self: self.relax.clipped)
     rparams = property(lambda self: self.relax.params)
 
-    def rebuild(self):
-        """Recompute fluid runs and boundary links from the flag field. Local."""
-        start, length = boundaries.fluid_runs(self.flag)
-        self._use_runs(start, length, int(length.sum()))
-        self.links = boundaries.Links(self.flag, self.bid, self.table)
+    def rebuild(self, reuse=None):
+        """Recompute fluid runs and boundary links from the flag field (`reuse`: see
+        boundaries.Links). Local."""
+        self.rebuild_runs()
+        self.links = boundaries.Links(self.flag, self.bid, self.table, reuse)
 
     def rebuild_runs(self):
         """Recompute the fluid runs from the flag field, keeping the links: after particle

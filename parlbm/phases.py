@@ -229,8 +229,8 @@ class FluidPhase(Phase):
     U_RUNAWAY = 0.4   # lattice speed beyond which a run is declared unstable (Mach ~0.7)
     CHECK_EVERY = 100  # steps between NaN / runaway checks
 
-    def __init__(self, run, buffer=None):
-        """`buffer`: see parlbm.fluid.Fluid."""
+    def __init__(self, run, buffer=None, links=None):
+        """`buffer`, `links`: see parlbm.fluid.Fluid."""
         from parlbm.fluid import Fluid
         from parlbm.rheology import Rheology
 
@@ -241,7 +241,7 @@ class FluidPhase(Phase):
         dtype = np.float32 if scene.numerics.precision == "float32" else np.float64
         rheology = Rheology.from_scene(scene.fluid, p)  # None: constant tau, no cost
         self.fluid = Fluid(sub, flag, bid, self.table, p.tau, scene.fluid.collision, p.gravity_lattice, dtype,
-                           scene.fluid.trt_magic, rheology, buffer)
+                           scene.fluid.trt_magic, rheology, buffer, links)
         self.surface = None  # the free-surface phase, when there is one
         self.clipping_warning = None  # said once per run (_clipping)
 
@@ -987,17 +987,18 @@ def unsupported(scene):
     return None
 
 
-def build(run, restoring=None, buffer=None):
+def build(run, restoring=None, buffer=None, links=None):
     """The phases of `run.scene`, in time-step order. `restoring`: None for a new run (the
     initial state from the scene), else the phase names of the run whose state load_state
     will put in next (a re-split): the same phases, without the initial state (the fill, the
     equilibrium populations: the state's interior and the halo exchanges after it set every
     cell that is not solid; the ghost cells of walls and open faces are solid, from the
-    scene's flags). `buffer`: for the populations (parlbm.fluid.Fluid). Collective."""
+    scene's flags). `buffer`, `links`: the last block's populations and wall links
+    (parlbm.fluid.Fluid). Collective."""
     scene = run.scene
     phases = []
     if scene.fluid is not None:
-        fluid = FluidPhase(run, buffer)
+        fluid = FluidPhase(run, buffer, links)
         phases.append(fluid)
         if fluid.fluid.rheology is not None:
             phases.append(RheologyPhase(fluid))

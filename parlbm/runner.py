@@ -5,6 +5,7 @@ is the command line one. Everything here is collective over `comm`.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
@@ -95,11 +96,11 @@ class Run:
         return next((ph for ph in self.phases if isinstance(ph, FluidPhase)), None)
 
     # -- physics -------------------------------------------------------------------------
-    def _build_phases(self, laps=None, restoring=None, buffer=None):
+    def _build_phases(self, laps=None, restoring=None, buffer=None, links=None):
         """The scene's phases on the current grid and subdomain, and the time step they
-        compose (timed into `laps`, new ones by default); `restoring`, `buffer`: see
+        compose (timed into `laps`, new ones by default); `restoring`, `buffer`, `links`: see
         phases.build. Collective."""
-        self.phases = phases.build(self, restoring, buffer)
+        self.phases = phases.build(self, restoring, buffer, links)
         by = {type(ph).__name__: ph for ph in self.phases}
         self.fluid = by["FluidPhase"].fluid if "FluidPhase" in by else None
         self.rheology = self.fluid.rheology if self.fluid is not None else None
@@ -150,19 +151,36 @@ class Run:
         (decomposition.redistribute), the phases are built on the new blocks and load it, and
         re-derive their ghosts, lists and links (load_state + restored). The clock, the
         schedules, the writers and the timers go on. Returns the wall seconds it took (the
-        largest over the ranks). Collective."""
+        largest over the ranks). The arrays it makes get small pages (_small_pages).
+        Collective."""
+        comm = self.comm
+        comm.Barrier()
+        t0 = _time.perf_counter()
+        with _small_pages():
+            self._resplit(cuts)
+        self._exclude_next = self.EXCLUDED_AFTER_RESPLIT
+        self.first_step_seconds = 0.0
+        self.rebalance_count += 1
+        seconds = _time.perf_counter() - t0
+        self.resplit_seconds += seconds
+        return comm.allreduce(seconds, op=_max())
+
+    def _resplit(self, cuts):
         from decomposition.migration import Migrator
         from decomposition.redistribute import redistribute, shift_planes
         from parlbm.lattice import Q
 
         comm = self.comm
-        comm.Barrier()
-        t0 = _time.perf_counter()
         old = self.grid
         new = ProcessGrid(comm, old.global_shape, old.periodic, old.dims, cuts, z_capacity=old.z_capacity)
         owners = Migrator(new, self.scene.domain.dx).owners if self.granular is not None else None
         state = self.state()
         buffer = self.fluid.F if self.fluid is not None else None
+        me = comm.Get_rank()
+        was, now = old.extent(old.coords_of(me)), new.extent(new.coords_of(me))
+        # the wall links of the planes this rank keeps (boundaries.Links' `reuse`)
+        links = ((self.fluid.links, int(now[2][0]) - int(was[2][0]))
+                 if self.fluid is not None and list(was[:2]) == list(now[:2]) else None)
         in_place = self._moves_in_place(new)
         if in_place:  # the populations move within their buffer; the new blocks take it
             fl = self.fluid
@@ -177,7 +195,8 @@ class Run:
         names = [ph.name for ph in self.phases]
         self.phases = self.timestep = self.fluid = self.rheology = self.fs = self.granular = None
         self.grid, self.sub = new, Subdomain(new)
-        self._build_phases(laps, restoring=names, buffer=buffer)
+        self._build_phases(laps, restoring=names, buffer=buffer, links=links)
+        links = None
         if in_place:
             if self.fluid.F is not buffer:
                 raise RuntimeError("re-split: the new blocks did not take the population buffer")
@@ -189,12 +208,6 @@ class Run:
         self.restored()
         if self.fluid is not None:
             self.active_cells = int(comm.allreduce(self._active_cells()))
-        self._exclude_next = self.EXCLUDED_AFTER_RESPLIT
-        self.first_step_seconds = 0.0
-        self.rebalance_count += 1
-        seconds = _time.perf_counter() - t0
-        self.resplit_seconds += seconds
-        return comm.allreduce(seconds, op=_max())
 
     def _moves_in_place(self, new):
         """Whether a re-split onto grid `new` can move the populations within their buffer
@@ -494,6 +507,25 @@ def unsupported(scene):
 def make_run(scene, comm, out_dir=None, progress=True):
     """The Run of a scene, made of its phases. Collective."""
     return Run(scene, comm, out_dir, progress)
+
+
+@contextlib.contextmanager
+def _small_pages():
+    """numpy without its transparent-huge-page advice (numpy asks the kernel for huge pages
+    for arrays of 4 MiB and more): where the kernel then compacts memory on a fault
+    (transparent_hugepage/defrag "madvise", this VM's setting), the first touch of a re-split's
+    new arrays cost 2-4 times the rest of the re-split and its first steps (2 ranks, dam break
+    of `parlbm bench --only balance_on`: 0.17 -> 0.10 s per re-split, first steps included).
+    The arrays made at the start keep the advice. Local."""
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:  # numpy < 2
+        from numpy.core.multiarray import _set_madvise_hugepage
+    before = _set_madvise_hugepage(False)
+    try:
+        yield
+    finally:
+        _set_madvise_hugepage(before)
 
 
 def _max():

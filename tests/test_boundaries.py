@@ -130,3 +130,36 @@ def test_mass_budget_closes_with_open_faces():
     gained = r1["fluid_mass"] - r0["fluid_mass"]
     assert abs(r1["boundary_mass_in"]) > 1e-3 * r0["fluid_mass"]  # the budget term is not trivial
     assert abs(gained - r1["boundary_mass_in"]) < 1e-12 * r0["fluid_mass"]
+
+
+def test_links_of_kept_planes_are_the_built_links():
+    """A z re-split's wall links (boundaries.Links with `reuse`: the planes both blocks have
+    taken from the last block's links, shifted) are the arrays a build from the flags gives,
+    for blocks that move down, up, grow, shrink, and share no plane with the last."""
+    d = channel(H=24, nx=12)
+    d["domain"]["size"][1] = 0.010
+    d["domain"]["periodic"] = [False, False, False]
+    d["boundary"] = {"x_min": {"type": "velocity", "value": [0.01, 0.0, 0.0]}, "x_max": "outflow",
+                     "y_min": "free_slip", "y_max": "free_slip", "z_min": "no_slip", "z_max": "no_slip"}
+    d["obstacle"] = [{"name": "ball", "shape": "sphere", "center": [0.006, 0.005, 0.011], "radius": 0.003}]
+    run = build(d)
+    flag, bid, table = run.fluid.flag, run.fluid.bid, run.fluid.table
+
+    def block(z0, z1):  # the ghosted block of interior planes z0 <= z < z1 (its ghost planes too)
+        return np.asfortranarray(flag[:, :, z0:z1 + 2]), np.asfortranarray(bid[:, :, z0:z1 + 2])
+
+    def arrays(links):
+        return {k: v for k, v in vars(links).items() if isinstance(v, np.ndarray)}
+
+    checked = 0
+    for (a0, a1), (b0, b1) in [((0, 10), (0, 14)), ((0, 14), (0, 10)), ((8, 24), (5, 24)), ((5, 24), (8, 24)),
+                               ((6, 16), (3, 20)), ((3, 20), (6, 16)), ((0, 8), (12, 24)), ((4, 12), (4, 12))]:
+        old = boundaries.Links(*block(a0, a1), table)
+        new = boundaries.Links(*block(b0, b1), table, reuse=(old, b0 - a0))
+        ref = boundaries.Links(*block(b0, b1), table)
+        got, want = arrays(new), arrays(ref)
+        assert sorted(got) == sorted(want) and len(ref) > 0
+        for k in want:
+            assert got[k].dtype == want[k].dtype and np.array_equal(got[k], want[k]), ((a0, a1), (b0, b1), k)
+        checked += 1
+    assert checked == 8

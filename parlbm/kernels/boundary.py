@@ -223,27 +223,27 @@ def _plane_links(flag, nx, ny, k, off, out_x, out_q, n, write):
 
 
 @numba.njit(parallel=True, cache=True)
-def solid_link_counts(flag, nx, ny, nz, off, counts):
-    """counts[k] = the links (x, q) of interior plane k of a ghosted flag field (flat, x
-    fastest): x a non-solid interior cell, q = 1..18 with x - off[q] solid. Returns their
-    total."""
+def solid_link_counts(flag, nx, ny, nz, off, counts, k0, k1):
+    """counts[k] = the links (x, q) of plane k of a ghosted flag field (flat, x fastest), for
+    the interior planes k0 <= k < k1: x a non-solid interior cell, q = 1..18 with x - off[q]
+    solid (counts of the other planes are left as they are). Returns their total."""
     none = np.zeros(0, np.int64)
-    for k in numba.prange(1, nz - 1):
+    for k in numba.prange(k0, k1):
         counts[k] = _plane_links(flag, nx, ny, k, off, none, none, 0, False)
     total = 0
-    for k in range(nz):
+    for k in range(k0, k1):
         total += counts[k]
     return total
 
 
 @numba.njit(parallel=True, cache=True)
-def solid_links(flag, nx, ny, nz, off, counts, out_x, out_q):
-    """The links of solid_link_counts into out_x, out_q, in cell order and, per cell, in
-    direction order (counts: its per-plane counts)."""
+def solid_links(flag, nx, ny, nz, off, counts, out_x, out_q, k0, k1):
+    """The links of solid_link_counts over planes k0 <= k < k1 into out_x, out_q, in cell
+    order and, per cell, in direction order (counts: its per-plane counts)."""
     first = np.zeros(nz + 1, np.int64)
-    for k in range(nz):
+    for k in range(k0, k1):
         first[k + 1] = first[k] + counts[k]
-    for k in numba.prange(1, nz - 1):
+    for k in numba.prange(k0, k1):
         _plane_links(flag, nx, ny, k, off, out_x, out_q, first[k], True)
 
 
