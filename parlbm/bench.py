@@ -210,8 +210,14 @@ def time_balance(case: str, n: int, comm) -> dict:
            "bytes_per_cell": comm.allreduce(sum(b for _, b in run.memory())) / comm.allreduce(cells),
            "imbalance": float(work.max() / work.mean())}
     if bal is not None:
+        # the re-splits' overhead: their seconds and what the steps after them took beyond
+        # the run's other steps (the mean of those; the steps themselves are the run's work)
+        excluded = len(bal.history) * run.EXCLUDED_AFTER_RESPLIT
+        other = (el - bal.seconds - bal.first_step_seconds) / max(run.sim.step - 1 - excluded, 1)
+        excess = bal.first_step_seconds - excluded * other
         res.update({"balance": BALANCE, "rebalance_count": len(bal.history), "resplit_seconds": bal.seconds,
-                    "first_step_seconds": bal.first_step_seconds, "balancer_mean_imbalance": bal.mean_imbalance(),
+                    "first_step_seconds": bal.first_step_seconds, "first_step_excess_seconds": excess,
+                    "resplit_overhead": (bal.seconds + max(excess, 0.0)) / el, "balancer_mean_imbalance": bal.mean_imbalance(),
                     "final_cuts": [list(c) for c in run.grid.cuts]})
     return res
 
@@ -437,7 +443,9 @@ def main_bench(args) -> int:
         res["cases"].append(r)
         if "imbalance" in r:
             more = (f"; {r['rebalance_count']} re-splits ({r['resplit_seconds']:.2f} s, first steps after them "
-                    f"{r['first_step_seconds']:.2f} s), the balancer's average {r['balancer_mean_imbalance']}"
+                    f"{r['first_step_seconds']:.2f} s, {r['first_step_excess_seconds']:.2f} s more than other steps; "
+                    f"overhead {r['resplit_overhead']:.1%} of the run), "
+                    f"the balancer's average {r['balancer_mean_imbalance']:.3f}"
                     if "rebalance_count" in r else "")
             print(f"  {case} on {ranks} x {r['threads']}: {r['seconds']:.1f} s, imbalance {r['imbalance']:.3f}{more}",
                   flush=True)

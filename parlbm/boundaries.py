@@ -139,17 +139,22 @@ class Links:
         nz = self.shape[2]
         self.off = (C[:, 0] * self.sx + C[:, 1] * self.sy + C[:, 2] * self.sz).astype(np.int64)
         flat_bid = bid.ravel(order="F")
+        self.table = table
+        # per link: cell x, direction q, boundary id, and for free-slip / outflow links the
+        # source cell s = y + n and the mirrored direction (src, qs); the links that are not
+        # no-slip grouped by cell: those of cell c are g_x[g_cell_start[c]:g_cell_start[c + 1]]
+        # (still in (cell, direction) order), with g_code = q + 32 kind + 256 bid
         kept = self._kept_planes(reuse)
         if kept is None:
-            self.x, self.q, self.bid = self._found(flat_flag, flat_bid, 1, nz - 1)
+            parts = [self._found(flat_flag, flat_bid, 1, nz - 1)]
         else:  # cell order, then direction: the planes below the kept ones, those, the planes above
             old, shift, ka, kb_ = kept
-            lo, hi = np.searchsorted(old.x, [(ka + shift) * self.sz, (kb_ + shift) * self.sz])
-            parts = [self._found(flat_flag, flat_bid, 1, ka),
-                     (old.x[lo:hi] - shift * self.sz, old.q[lo:hi], old.bid[lo:hi]),
+            parts = [self._found(flat_flag, flat_bid, 1, ka), self._taken(old, shift, ka, kb_),
                      self._found(flat_flag, flat_bid, kb_, nz - 1)]
-            self.x, self.q, self.bid = (np.concatenate([p[i] for p in parts]) for i in range(3))
-        n = self.x.size
+        (self.x, self.q, self.bid, self.src, self.qs, self.g_x, self.g_code, self.g_src,
+         self.g_qs) = (np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i] for i in range(9))
+        ends = np.cumsum([0] + [p[5].size for p in parts])
+        self.g_cell_start = np.concatenate([p[9] + e for p, e in zip(parts, ends)] + [ends[-1:]]).astype(np.int64)
         self.kind = table.kind[self.bid]
         # fill(): the no-slip links as runs of consecutive link cells per direction (a copy
         # each, kernels.boundary.fill_no_slip_runs), the other kinds per cell (fill_links).
@@ -159,19 +164,7 @@ class Links:
         nr = kb.direction_runs(self.x, self.q, nos, run_q, run_start, run_len)
         self.ns_q, self.ns_start, self.ns_len = run_q[:nr].copy(), run_start[:nr].copy(), run_len[:nr].copy()
         self.ns_chunk = run_chunks(self.ns_len)
-        # Source cell s = y + n and mirrored direction for free-slip / outflow links; the
-        # links that are not no-slip grouped by cell: those of cell c are
-        # g_x[g_cell_start[c]:g_cell_start[c + 1]] (still in (cell, direction) order)
-        self.src, self.qs = np.empty(n, np.int64), np.empty(n, np.int64)
-        ng = n - m
-        self.g_x, self.g_code, self.g_src, self.g_qs = (np.empty(ng, np.int64) for _ in range(4))
-        starts = np.empty(ng + 1, np.int64)
-        ncell = kb.other_links(self.x, self.q, self.bid, self.kind, self.off, np.array([self.sx, self.sy, self.sz]),
-                               table.face_axis, table.face_inward, MIRROR, flat_flag, self.src, self.qs,
-                               self.g_x, self.g_code, self.g_src, self.g_qs, starts)
-        self.g_cell_start = starts[:ncell + 1].copy()
         self.cells = np.arange(self.g_cell_start.size - 1, dtype=np.int64)  # those fill_links visits (a free surface sets it)
-        self.table = table
         # The obstacles' links, obstacle by obstacle: those of obstacle o are
         # obstacle_links[obstacle_span[o]:obstacle_span[o + 1]] (indices into x), c_qb of each.
         nobst = len(table.kind) - FIRST_OBSTACLE
@@ -202,15 +195,35 @@ class Links:
         return (old, int(shift), ka, kb_) if ka < kb_ else None
 
     def _found(self, flat_flag, flat_bid, k0, k1):
-        """(x, q, bid) of the links of the interior planes k0 <= k < k1, from the flags."""
+        """The per-link arrays (x, q, bid, src, qs, g_x, g_code, g_src, g_qs, and the starts of
+        the cells' groups in g_x) of the interior planes k0 <= k < k1, from the flags."""
         nx, ny, nz = self.shape
         counts = np.zeros(nz, np.int64)
         n = kb.solid_link_counts(flat_flag, nx, ny, nz, self.off, counts, k0, k1) if k0 < k1 else 0
-        x, q, b = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+        x, q, b, src, qs = (np.empty(n, np.int64) for _ in range(5))
         if n:
             kb.solid_links(flat_flag, nx, ny, nz, self.off, counts, x, q, k0, k1)  # cell order, then direction
             kb.link_bids(x, q, self.off, flat_bid, b)
-        return x, q, b
+        kind = self.table.kind[b]
+        ng = n - int((kind == kb.NO_SLIP).sum())
+        g = [np.empty(ng, np.int64) for _ in range(4)]
+        starts = np.empty(ng + 1, np.int64)
+        t = self.table
+        ncell = kb.other_links(x, q, b, kind, self.off, np.array([self.sx, self.sy, self.sz]), t.face_axis,
+                               t.face_inward, MIRROR, flat_flag, src, qs, *g, starts)
+        return (x, q, b, src, qs, *g, starts[:ncell])
+
+    def _taken(self, old, shift, ka, kb_):
+        """_found's arrays of this block's interior planes ka <= k < kb from `old`, whose plane
+        k + shift each is: the same links, their cells (and source cells) shifted by the planes."""
+        d = shift * self.sz
+        lo, hi = np.searchsorted(old.x, [(ka + shift) * self.sz, (kb_ + shift) * self.sz])
+        glo, ghi = np.searchsorted(old.g_x, [(ka + shift) * self.sz, (kb_ + shift) * self.sz])
+        clo, chi = np.searchsorted(old.g_cell_start[:-1], [glo, ghi])
+        src, g_src = old.src[lo:hi], old.g_src[glo:ghi]
+        return (old.x[lo:hi] - d, old.q[lo:hi], old.bid[lo:hi], np.where(src >= 0, src - d, src), old.qs[lo:hi],
+                old.g_x[glo:ghi] - d, old.g_code[glo:ghi], np.where(g_src >= 0, g_src - d, g_src),
+                old.g_qs[glo:ghi], old.g_cell_start[clo:chi] - glo)
 
     def __len__(self):
         return int(self.x.size)
