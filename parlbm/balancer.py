@@ -155,6 +155,7 @@ class Balancer:
         self._seen = self._widths(run.grid.cuts)  # block widths whose kernels this process has
         self.initial_cuts = [list(c) for c in run.grid.cuts]  # the run's first (initial_cuts or equal)
         self._pending_cold = False
+        self._trend = {}  # axis -> (step, plane counts) at the last check (look-ahead of the cuts)
         self._mark()
 
     def attach(self):
@@ -206,6 +207,18 @@ class Balancer:
         """Predicted seconds per step of every plane of cells along `axis` (whole domain).
         Collective."""
         return self.model.costs(self.plane_counts(axis))
+
+    def ahead(self, axis, step, counts, steps_ahead):
+        """The plane counts `steps_ahead` steps on, extrapolated from those of the last check
+        (linearly, at least 0): the flow moves the load on, so cuts made for the middle of the
+        next interval stay balanced about twice as long as cuts for now. `counts` are kept for
+        the next check. Local (the counts are the whole domain's)."""
+        last = self._trend.get(axis)
+        self._trend[axis] = (step, counts)
+        if last is None or last[0] >= step or steps_ahead <= 0:
+            return counts
+        rate = (counts - last[1]) / float(step - last[0])
+        return np.maximum(counts + rate * steps_ahead, 0.0)
 
     def _widths(self, cuts):
         """The block widths that set the kernels' layout (kernels.codegen.layout): along x and
@@ -307,17 +320,26 @@ class Balancer:
         self.model.fit()
         self._mark()
         self._record()
+        # the plane counts of every check (the trend the cuts look ahead along)
+        counts_now = {a: self.plane_counts(a) for a in range(3) if run.grid.dims[a] > 1}
         if not (self.force or measured > self.threshold):
+            for a, c in counts_now.items():
+                self.ahead(a, step, c, 0)
             return None
         old = run.grid.cuts
         new, pred_old, pred_new = list(old), 1.0, 1.0
+        # cuts for the middle of the next interval: half as many steps as the last cuts
+        # lasted (the first: since the start; at most HORIZON checks, not past the run's end)
+        lasted = step - (self.history[-1]["step"] if self.history else 0)
+        half = 0.5 * max(0, min(run.sim.stop_step - step, HORIZON * self.every, lasted))
         for a in range(3):
             p = run.grid.dims[a]
             if p == 1:
                 continue
-            costs = self.plane_costs(a)
+            now = self.model.costs(counts_now[a])
+            costs = self.model.costs(self.ahead(a, step, counts_now[a], half))
             if usable:
-                costs = costs * self._corrected(costs, a, S / steps)
+                costs = costs * self._corrected(now, a, S / steps)
             zcap = run.grid.z_capacity if a == 2 else None
             cut = B.new_cuts(costs, p, min(self.min_width(), run.grid.global_shape[a] // p), zcap)
             new[a] = cut

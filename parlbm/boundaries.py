@@ -140,10 +140,10 @@ class Links:
         self.off = (C[:, 0] * self.sx + C[:, 1] * self.sy + C[:, 2] * self.sz).astype(np.int64)
         flat_bid = bid.ravel(order="F")
         self.table = table
-        # per link: cell x, direction q, boundary id, and for free-slip / outflow links the
-        # source cell s = y + n and the mirrored direction (src, qs); the links that are not
-        # no-slip grouped by cell: those of cell c are g_x[g_cell_start[c]:g_cell_start[c + 1]]
-        # (still in (cell, direction) order), with g_code = q + 32 kind + 256 bid
+        # per link: cell x, direction q, boundary id; the links that are not no-slip grouped
+        # by cell: those of cell c are g_x[g_cell_start[c]:g_cell_start[c + 1]] (still in
+        # (cell, direction) order), with g_code = q + 32 kind + 256 bid, and for free-slip /
+        # outflow links the source cell s = y + n and the mirrored direction (g_src, g_qs)
         kept = self._kept_planes(reuse)
         if kept is None:
             parts = [self._found(flat_flag, flat_bid, 1, nz - 1)]
@@ -151,10 +151,10 @@ class Links:
             old, shift, ka, kb_ = kept
             parts = [self._found(flat_flag, flat_bid, 1, ka), self._taken(old, shift, ka, kb_),
                      self._found(flat_flag, flat_bid, kb_, nz - 1)]
-        (self.x, self.q, self.bid, self.src, self.qs, self.g_x, self.g_code, self.g_src,
-         self.g_qs) = (np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i] for i in range(9))
-        ends = np.cumsum([0] + [p[5].size for p in parts])
-        self.g_cell_start = np.concatenate([p[9] + e for p, e in zip(parts, ends)] + [ends[-1:]]).astype(np.int64)
+        (self.x, self.q, self.bid, self.g_x, self.g_code, self.g_src,
+         self.g_qs) = (np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i] for i in range(7))
+        ends = np.cumsum([0] + [p[3].size for p in parts])
+        self.g_cell_start = np.concatenate([p[7] + e for p, e in zip(parts, ends)] + [ends[-1:]]).astype(np.int64)
         self.kind = table.kind[self.bid]
         # fill(): the no-slip links as runs of consecutive link cells per direction (a copy
         # each, kernels.boundary.fill_no_slip_runs), the other kinds per cell (fill_links).
@@ -195,8 +195,8 @@ class Links:
         return (old, int(shift), ka, kb_) if ka < kb_ else None
 
     def _found(self, flat_flag, flat_bid, k0, k1):
-        """The per-link arrays (x, q, bid, src, qs, g_x, g_code, g_src, g_qs, and the starts of
-        the cells' groups in g_x) of the interior planes k0 <= k < k1, from the flags."""
+        """The per-link arrays (x, q, bid, g_x, g_code, g_src, g_qs, and the starts of the
+        cells' groups in g_x) of the interior planes k0 <= k < k1, from the flags."""
         nx, ny, nz = self.shape
         counts = np.zeros(nz, np.int64)
         n = kb.solid_link_counts(flat_flag, nx, ny, nz, self.off, counts, k0, k1) if k0 < k1 else 0
@@ -211,7 +211,7 @@ class Links:
         t = self.table
         ncell = kb.other_links(x, q, b, kind, self.off, np.array([self.sx, self.sy, self.sz]), t.face_axis,
                                t.face_inward, MIRROR, flat_flag, src, qs, *g, starts)
-        return (x, q, b, src, qs, *g, starts[:ncell])
+        return (x, q, b, *g, starts[:ncell])
 
     def _taken(self, old, shift, ka, kb_):
         """_found's arrays of this block's interior planes ka <= k < kb from `old`, whose plane
@@ -220,10 +220,9 @@ class Links:
         lo, hi = np.searchsorted(old.x, [(ka + shift) * self.sz, (kb_ + shift) * self.sz])
         glo, ghi = np.searchsorted(old.g_x, [(ka + shift) * self.sz, (kb_ + shift) * self.sz])
         clo, chi = np.searchsorted(old.g_cell_start[:-1], [glo, ghi])
-        src, g_src = old.src[lo:hi], old.g_src[glo:ghi]
-        return (old.x[lo:hi] - d, old.q[lo:hi], old.bid[lo:hi], np.where(src >= 0, src - d, src), old.qs[lo:hi],
-                old.g_x[glo:ghi] - d, old.g_code[glo:ghi], np.where(g_src >= 0, g_src - d, g_src),
-                old.g_qs[glo:ghi], old.g_cell_start[clo:chi] - glo)
+        g_src = old.g_src[glo:ghi]
+        return (old.x[lo:hi] - d, old.q[lo:hi], old.bid[lo:hi], old.g_x[glo:ghi] - d, old.g_code[glo:ghi],
+                np.where(g_src >= 0, g_src - d, g_src), old.g_qs[glo:ghi], old.g_cell_start[clo:chi] - glo)
 
     def __len__(self):
         return int(self.x.size)

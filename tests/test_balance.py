@@ -132,3 +132,21 @@ def test_new_cuts_keep_blocks_within_the_capacity():
     with pytest.raises(ValueError):
         B.new_cuts(c, 2, 4, max_width=49)  # 100 planes do not fit two blocks of 49
 
+
+
+def test_cuts_look_ahead_along_the_trend_of_the_plane_counts():
+    """Balancer.ahead: the plane counts extrapolated linearly from the last check's (per step,
+    at least 0); the first check, a zero look-ahead or a check at the same step gives the
+    counts as they are; every call keeps its counts for the next."""
+    from parlbm.balancer import Balancer
+
+    b = Balancer.__new__(Balancer)
+    b._trend = {}
+    c0 = np.array([[10.0, 0.0], [4.0, 2.0]])
+    assert np.array_equal(b.ahead(2, 100, c0, 500), c0)
+    c1 = np.array([[6.0, 1.0], [5.0, 2.0]])  # 100 steps on: -4, +1 and +1, 0 per plane
+    got = b.ahead(2, 200, c1, 50)
+    assert np.allclose(got, [[4.0, 1.5], [5.5, 2.0]])
+    far = b.ahead(2, 300, c0, 1000)  # back to c0: +4, -1 and -1, 0 per 100 steps
+    assert np.allclose(far, [[50.0, 0.0], [0.0, 2.0]])  # clipped at 0
+    assert np.array_equal(b.ahead(2, 300, c1, 100), c1) and np.array_equal(b.ahead(2, 400, c1, 0), c1)
