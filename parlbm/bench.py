@@ -407,11 +407,14 @@ def main_bench(args) -> int:
         plan.append((case, "float64", 1, 1, COUPLED_N))
     if cores > 1:  # and on all cores (the links' kernel has threads, the map and the DEM not)
         plan += [(case, "float64", 1, cores, COUPLED_N) for case in ("coupled10", "coupled30")]
-    # the load balancer on the dam break of case dambreak: 1 rank x all cores, 2 ranks static and
-    # balanced, and 4 ranks of one thread each (oversubscribed on a 2-core machine)
+    # the load balancer on the dam break of case dambreak: 1 rank x all cores before and after
+    # 2 ranks static and balanced (the machine drifts by 15-30% from minute to minute: the
+    # threads' reference is the mean of the two), and 4 ranks of one thread each
+    # (oversubscribed on a 2-core machine)
     plan.append(("balance_static", "float64", 1, cores, n))
-    for ranks in (2, 4):
-        plan += [("balance_static", "float64", ranks, 1, n), ("balance_on", "float64", ranks, 1, n)]
+    plan += [("balance_static", "float64", 2, 1, n), ("balance_on", "float64", 2, 1, n),
+             ("balance_static", "float64", 1, cores, n)]
+    plan += [("balance_static", "float64", 4, 1, n), ("balance_on", "float64", 4, 1, n)]
     if args.quick:  # a smoke test of every kind of case, well under 30 s: one MPI run, no 2n, no whole run
         plan = [("periodic", "float64", 1, cores, n), ("periodic", "float32", 1, cores, n),
                 ("walled", "float64", 1, cores, n), ("periodic", "float64", 2, 1, n),
@@ -474,7 +477,6 @@ def main_bench(args) -> int:
     # the balanced dam break: wall seconds of static / balanced on 2 ranks, and of 1 rank x all
     # cores / 2 balanced ranks (> 1: the balanced ranks are faster)
     ratios += [("balance_speedup_2_ranks", key("balance_static", n, 2, 1), key("balance_on", n, 2, 1), "seconds"),
-               ("balance_2_ranks_vs_threads", key("balance_static", n, 1, cores), key("balance_on", n, 2, 1), "seconds"),
                ("balance_speedup_4_ranks_oversubscribed", key("balance_static", n, 4, 1), key("balance_on", n, 4, 1),
                 "seconds")]
     # the coupled step against the fluid-only step on the same lattice (seconds per step; the
@@ -484,6 +486,10 @@ def main_bench(args) -> int:
                        key("coupled0", COUPLED_N, 1, 1), "seconds_per_step"))
     by = {(c["case"], c["n"], c["ranks"], c["threads"]): c for c in res["cases"] if c["precision"] == "float64"}
     summary = {name: by[num][field] / by[den][field] for name, num, den, field in ratios if num in by and den in by}
+    threads = [c["seconds"] for c in res["cases"] if c["precision"] == "float64"
+               and (c["case"], c["n"], c["ranks"], c["threads"]) == key("balance_static", n, 1, cores)]
+    if threads and key("balance_on", n, 2, 1) in by:  # the mean of the runs before and after
+        summary["balance_2_ranks_vs_threads"] = float(np.mean(threads)) / by[key("balance_on", n, 2, 1)]["seconds"]
     for frac in (10, 30):  # measured in alternating rounds, when the case ran (time_coupled)
         for th, suffix in ((1, ""), (cores, f"_{cores}_threads")):
             c = by.get(key(f"coupled{frac}", COUPLED_N, 1, th), {})
