@@ -204,11 +204,11 @@ class Links:
         if n:
             kb.solid_links(flat_flag, nx, ny, nz, self.off, counts, x, q, k0, k1)  # cell order, then direction
             kb.link_bids(x, q, self.off, flat_bid, b)
-        kind = self.table.kind[b]
+        t = self.table
+        kind = t.kind[b]
         ng = n - int((kind == kb.NO_SLIP).sum())
         g = [np.empty(ng, np.int64) for _ in range(4)]
         starts = np.empty(ng + 1, np.int64)
-        t = self.table
         ncell = kb.other_links(x, q, b, kind, self.off, np.array([self.sx, self.sy, self.sz]), t.face_axis,
                                t.face_inward, MIRROR, flat_flag, src, qs, *g, starts)
         return (x, q, b, *g, starts[:ncell])

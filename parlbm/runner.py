@@ -196,7 +196,7 @@ class Run:
         self.phases = self.timestep = self.fluid = self.rheology = self.fs = self.granular = None
         self.grid, self.sub = new, Subdomain(new)
         self._build_phases(laps, restoring=names, buffer=buffer, links=links)
-        links = None
+        del links  # the last block's wall links: freed before the state is loaded
         if in_place:
             if self.fluid.F is not buffer:
                 raise RuntimeError("re-split: the new blocks did not take the population buffer")
