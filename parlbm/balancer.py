@@ -5,12 +5,16 @@ grid to equalise the cost predicted by decomposition.balance.CostModel, and the 
 onto the new blocks in memory (Run.resplit).
 
 Cost model: seconds per step of each cell kind (the flags gas, fluid, interface, solid,
-particle) and per particle, fitted from the measured work of the ranks over the last
-intervals. The fallback weights before the first measurement (FALLBACK, measured on the
-2-core VM, 1 thread: a static pool of 64 x 16 x 60 cells, 2 ranks): fluid 15 ns per cell
-and step (stream-collide), interface 100 ns (exchange, reconstruction, conversions), gas
-2 ns (flag scans, stability-check moments), solid 3 ns (wall slots), a particle cell 20 ns
+particle) and per particle, fitted from the measured work of the ranks over the last WINDOW
+checks (the cost of a kind does not change during a run; a short window of 2 ranks' rows
+could not tell the gas cells' cost from the fluid's: with 8 checks the fit gave gas 1.2-1.7
+ns and fluid 16-18 ns on the bench's dam break and predicted the wrong rank as the slower).
+The fallback weights before the first measurement (FALLBACK; what the fit finds on the
+bench's 2-rank dam break, 2-core VM, 1 thread a rank): fluid 30 ns per cell and step
+(stream-collide, wall links, lists), interface 100 ns (exchange, reconstruction,
+conversions), gas 0.5 ns (flag scans), solid 3 ns (wall slots), a particle cell 20 ns
 (until the coupling measures it), a particle 1 us per DEM step; fixed 0.3 ms per step.
+The counts come from one pass over the flags (kernels.boundary.plane_kind_counts).
 
 The first cuts of a balanced run (Run, initial_cuts) equalise the fallback cost of the
 scene's initial liquid, so that the run starts balanced; a scene with particles starts on the
@@ -44,10 +48,11 @@ from decomposition import balance as B
 from parlbm import flags
 
 KINDS = ("gas", "fluid", "interface", "solid", "particle_cell", "particle")
-FALLBACK = (2e-9, 15e-9, 100e-9, 3e-9, 20e-9, 1e-6)  # seconds per cell (particle) and step
+FALLBACK = (0.5e-9, 30e-9, 100e-9, 3e-9, 20e-9, 1e-6)  # seconds per cell (particle) and step
 FALLBACK_OVERHEAD = 3e-4                              # seconds per step and rank
 MIN_FLUID_WIDTH = 4  # planes: the ghost layer and the free surface's band stay inside a block
 MIN_GAIN = 0.97      # re-split only if the predicted imbalance drops below this times the current
+WINDOW = 32          # checks the cost model is fitted over (see the module's doc)
 HORIZON = 20         # checks over which a re-split must pay for itself (at most: the run's end)
 # the kernels of new block shapes, before a compile was measured: 1.7-6 s for the two
 # stream-collide kernels of each rank's new block on the 2-core VM (2 ranks), by its load
@@ -141,7 +146,7 @@ class Balancer:
         self.every = int(every if every is not None else (b.every if b else 200))
         self.threshold = float(threshold if threshold is not None else (b.threshold if b else 1.15))
         self.force, self.propose, self.verbose = force, propose, log and run.comm.Get_rank() == 0
-        self.model = B.CostModel(KINDS, FALLBACK, FALLBACK_OVERHEAD)
+        self.model = B.CostModel(KINDS, FALLBACK, FALLBACK_OVERHEAD, window=WINDOW)
         self.history = []
         self.seconds = 0.0  # re-split wall seconds (max over ranks), all re-splits
         self.first_step_seconds = 0.0  # the first steps after them (kernel loads or compiles)
@@ -166,13 +171,20 @@ class Balancer:
         return self
 
     # -- measurement ---------------------------------------------------------------------
-    def _codes(self):
-        """Kind code of each interior cell of this block (None without a fluid)."""
+    # the kind of each flag value: the transient conversion states count as interface
+    _KIND_OF = np.array([f if f <= flags.PARTICLE else flags.INTERFACE for f in range(256)], np.int64)
+
+    def _block_planes(self, axis):
+        """Cells of each kind (the flags) in every interior plane of this block along `axis`:
+        (width, 5) int64 (None without a fluid). One pass over the flags (a kernel)."""
         fl = self.run.fluid
         if fl is None:
             return None
-        f = fl.flag[1:-1, 1:-1, 1:-1]
-        return np.where(f > flags.PARTICLE, flags.INTERFACE, f)  # transient conversion states
+        from parlbm.kernels.boundary import plane_kind_counts
+
+        out = np.zeros((int(self.run.sub.shape[axis]), 5), np.int64)
+        plane_kind_counts(fl.flag, self._KIND_OF, int(axis), out)
+        return out
 
     def _positions(self):
         g = self.run.granular
@@ -180,10 +192,10 @@ class Balancer:
 
     def _counts(self):
         """This rank's cells of each kind and particles."""
-        codes = self._codes()
+        planes = self._block_planes(2)
         c = np.zeros(len(KINDS))
-        if codes is not None:
-            c[:5] = np.bincount(codes.ravel(), minlength=5)[:5]
+        if planes is not None:
+            c[:5] = planes.sum(axis=0)
         c[5] = len(self._positions())
         return c
 
@@ -196,10 +208,11 @@ class Balancer:
         domain; (planes, kinds)). Collective."""
         run = self.run
         n = run.grid.global_shape[axis]
-        codes = self._codes()
+        planes = self._block_planes(axis)
         local = np.zeros((n, len(KINDS)), np.int64)
-        if codes is not None:
-            local[:, :5] = B.plane_counts(codes, 5, axis, int(run.sub.start[axis]), n)
+        if planes is not None:
+            lo = int(run.sub.start[axis])
+            local[lo:lo + len(planes), :5] = planes
         local[:, 5] = B.item_plane_counts(self._positions(), 0.0, run.scene.domain.dx, axis, n)
         return B.global_plane_counts(run.comm, local)
 

@@ -164,7 +164,8 @@ class FreeSurface:
         the flags (and those moments) travel (mark_exchanges)."""
         fl, f = self.fl, self.flat
         if self.needs_mom:
-            kf.shell_moments(fl.F, fl.parity * Q * fl.GS, fl.GS, self.shape_arr, self.mom_sides, self.mom)
+            kf.shell_moments(fl.F, fl.parity * Q * fl.GS, fl.GS, self.shape_arr, self.mom_sides, f["flag"],
+                             self.mom)
         self.nconv = kf.mark(self.rho_in, self.shape_arr, self.icells, f["flag"], f["mass"], f["phi"], EPS, LONELY,
                              self.mark_new, self.conv_buf)
 

@@ -41,8 +41,10 @@ SLOTS = (
     "post-collide",  # free surface: the interface cells the runs do not take
     "swap",          # fluid: the written copy becomes the current one
     "map",           # coupling: particles onto the lattice (cells covered / uncovered, links, runs)
-    "surface",       # free surface: cell conversions, flags, runs
-    "boundaries",    # fluid: population halo, wall links (then coupling: moving links)
+    "surface",       # free surface: cell conversions; the halo of their flags, mass and fill
+    "halo",          # fluid: population halo (started with the exchanges just before it)
+    "lists",         # free surface: runs and interface lists (the wall links' wetted cells)
+    "boundaries",    # fluid: wall links (then coupling: moving links)
     "forces",        # coupling: hydrodynamic force and torque on the particles
     "particles",     # granular: DEM step(s)
     "checks",        # fluid: NaN / runaway check
@@ -64,7 +66,15 @@ class TimeStep:
     """The ordered pieces of the phases; `advance()` runs them once and times each named piece
     into `laps`, and the time spent in the halo exchanges (waiting for neighbours, packing)
     into `exchange_seconds`: a rank's work is the rest (the imbalance column). Collective when
-    a piece is (halo exchanges)."""
+    a piece is (halo exchanges).
+
+    A piece with exchanges and no work that follows a piece with exchanges joins them: all
+    are started, then all finished (one wait for the neighbours instead of two; exchanges of
+    different arrays do not depend on each other). Every exchange is a point where a rank
+    waits for its neighbours, so fewer of them let the work of one stretch between two
+    exchanges make up for another's: the load balancer equalises a rank's whole step, and a
+    rank waits for whatever each stretch differs by. The joined time is booked under the
+    first piece's name."""
 
     def __init__(self, phases, laps=None):
         self.laps = laps if laps is not None else Laps()
@@ -74,24 +84,39 @@ class TimeStep:
         if unknown:
             raise ValueError(f"unknown time-step slots {sorted(unknown)}; the slots are {SLOTS}")
         self.pieces = [pc for slot in SLOTS for d in by_slot for pc in d.get(slot, ())]
+        plan = []  # [work, exchanges, name]
+        for pc in self.pieces:
+            last = plan[-1] if plan else None
+            if (pc.work is None and pc.exchanges and last is not None and last[1]
+                    and not set(map(id, pc.exchanges)) & set(map(id, last[1]))):
+                last[1] = last[1] + pc.exchanges
+                if last[2] is None:
+                    last[2] = pc.name
+            else:
+                plan.append([pc.work, pc.exchanges, pc.name])
+        self._plan = [tuple(p) for p in plan]
 
     def advance(self):
         laps = self.laps
         laps.begin()
-        for pc in self.pieces:
-            if pc.work is not None:
-                pc.work()
-            if pc.exchanges:
+        for work, exchanges, name in self._plan:
+            if work is not None:
+                work()
+            if exchanges:
                 t = _time.perf_counter()
-                for h in pc.exchanges:
+                for h in exchanges:
                     h.start()
-                for h in pc.exchanges:
+                for h in exchanges:
                     h.finish()
                 self.exchange_seconds += _time.perf_counter() - t
-            if pc.name is None:
+            if name is None:
                 laps.skip()
             else:
-                laps.lap(pc.name)
+                laps.lap(name)
+
+    def exchange_points(self) -> int:
+        """How many times a step waits for its neighbours (groups of exchanges)."""
+        return sum(1 for _, exchanges, _ in self._plan if exchanges)
 
     def names(self):
         return [pc.name for pc in self.pieces if pc.name is not None]
@@ -272,7 +297,8 @@ class FluidPhase(Phase):
                 "swap": [Piece(None, fl.swap)],
                 # the population halo of the new copy (the Fluid exchanges its current copy),
                 # then the wall links' slots
-                "boundaries": [Piece(fl.LAP_PREPARE, None, (fl,)), Piece(fl.LAP_PREPARE, fl.fill_walls)],
+                "halo": [Piece(fl.LAP_PREPARE, None, (fl,))],
+                "boundaries": [Piece(fl.LAP_PREPARE, fl.fill_walls)],
                 "checks": [Piece(None, self._check_now)]}
 
     def _check_now(self):
@@ -549,8 +575,10 @@ class FreeSurfacePhase(Phase):
                             Piece(conv, fs.excess_shares, (fs.h_share,)),
                             Piece(conv, fs.gather_shares),
                             Piece("free surface: flag, mass, fill halo exchange", None,
-                                  (fs.h_flag, fs.h_mass, fs.h_phi)),
-                            Piece("free surface: runs and interface lists", fs.rebuild)]}
+                                  (fs.h_flag, fs.h_mass, fs.h_phi))],
+                # after the population halo, which starts with the flags' (one wait, not two):
+                # the lists read the flags only; the wall links' fill reads the wetted cells
+                "lists": [Piece("free surface: runs and interface lists", fs.rebuild)]}
 
     def state(self):
         fs = self.fs

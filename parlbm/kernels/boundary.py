@@ -176,6 +176,24 @@ def vector_runs(run_start, run_len, n, width, out_start, out_len):
 
 
 @numba.njit(cache=True)
+def plane_kind_counts(flag, kind_of, axis, out):
+    """Adds to out[p, kind_of[flag]] one per interior cell of the ghosted flag field (3-D, x
+    fastest) in its plane p along `axis` (0 .. interior width - 1): the load balancer's cell
+    counts in one pass over the flags, with no temporary arrays. `kind_of`: int64, the kind
+    of each flag value. Local."""
+    nx, ny, nz = flag.shape
+    for k in range(1, nz - 1):
+        for j in range(1, ny - 1):
+            if axis == 0:
+                for i in range(1, nx - 1):
+                    out[i - 1, kind_of[flag[i, j, k]]] += 1
+            else:
+                p = j - 1 if axis == 1 else k - 1
+                for i in range(1, nx - 1):
+                    out[p, kind_of[flag[i, j, k]]] += 1
+
+
+@numba.njit(cache=True)
 def flag_runs(flag, value, run_start, run_len):
     """Runs of consecutive `value` cells along x in the interior of the ghosted flag field
     (3-D, x fastest): flat start index and length, ordered by (k, j, i); the arrays of

@@ -332,10 +332,14 @@ def _is_receiver(f):
 
 
 @numba.njit(inline="always")
-def _moments_line(F, base, G, x0, stride, n, mom):
-    """cell_moments of the n cells x0 + c * stride into mom[c * G + x]."""
+def _moments_line(F, base, G, x0, stride, n, flag, mom):
+    """cell_moments of the liquid cells (FLUID, INTERFACE) among the n cells x0 + c * stride
+    into mom[c * G + x]; the others' entries are left as they are."""
     for c in range(n):
         x = x0 + c * stride
+        f = flag[x]
+        if f != FLUID and f != INTERFACE:
+            continue
         r, jx, jy, jz = cell_moments(F, base, G, x)
         mom[x] = r
         mom[G + x] = jx
@@ -344,20 +348,26 @@ def _moments_line(F, base, G, x0, stride, n, mom):
 
 
 @numba.njit(parallel=True, cache=True)
-def shell_moments(F, base, G, shape, sides, mom):
-    """(rho, jx, jy, jz) of the cells of the outer interior layer on the block sides whose
-    ghosts are exchanged (sides[2 a + h]: axis a, low h = 0 / high h = 1) into
-    mom[c * G + x], for the ghost exchange that init_new_interface reads. Reads F copy `base`."""
+def shell_moments(F, base, G, shape, sides, flag, mom):
+    """(rho, jx, jy, jz) of the liquid cells (FLUID, INTERFACE) of the outer interior layer on
+    the block sides whose ghosts are exchanged (sides[2 a + h]: axis a, low h = 0 / high
+    h = 1) into mom[c * G + x], for the ghost exchange that init_new_interface reads. Call it
+    before mark: init_new_interface reads a ghost's moments only where that cell is a source
+    (FLUID, INTERFACE, TO_FLUID, IF_FROM_FLUID), which only a cell that was FLUID or
+    INTERFACE here can be by then (gas cells become NEW_IF at most), so the entries of gas
+    and solid cells are not computed (a gas-covered cut costs a flag scan). Reads F copy
+    `base`, flag."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     for k in numba.prange(1, nz - 1):
         for h in range(2):
             if sides[h]:  # x side: a line along y
-                _moments_line(F, base, G, (1 if h == 0 else nx - 2) + nx * (1 + ny * k), nx, ny - 2, mom)
+                _moments_line(F, base, G, (1 if h == 0 else nx - 2) + nx * (1 + ny * k), nx, ny - 2, flag, mom)
             if sides[2 + h]:  # y side: a line along x
-                _moments_line(F, base, G, 1 + nx * ((1 if h == 0 else ny - 2) + ny * k), 1, nx - 2, mom)
-            if (k == 1 and sides[4]) or (k == nz - 2 and sides[5]):  # z side: the whole plane
-                for j in range(1, ny - 1):
-                    _moments_line(F, base, G, 1 + nx * (j + ny * k), 1, nx - 2, mom)
+                _moments_line(F, base, G, 1 + nx * ((1 if h == 0 else ny - 2) + ny * k), 1, nx - 2, flag, mom)
+    for t in numba.prange(2 * (ny - 2)):  # z sides: whole planes, line by line
+        h, j = t // (ny - 2), 1 + t % (ny - 2)
+        if sides[4 + h]:
+            _moments_line(F, base, G, 1 + nx * (j + ny * (1 if h == 0 else nz - 2)), 1, nx - 2, flag, mom)
 
 
 @numba.njit(inline="always")
