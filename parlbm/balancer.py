@@ -20,8 +20,11 @@ The first cuts of a balanced run (Run, initial_cuts) equalise the fallback cost 
 scene's initial liquid, so that the run starts balanced; a scene with particles starts on the
 equal split.
 
-The measure is the series column's: each rank's wall time in its steps, the time in halo
-exchanges and in the DEM's particle exchanges left out (Run.compute_seconds). The first
+A re-split is decided on the measured imbalance of the last two intervals on the current
+cuts (one after a re-split): one interval in which a rank lost its core for a while does not
+move the cuts on its own. The measure is the series column's: each rank's wall time in its
+steps, the time in halo exchanges and in the DEM's particle exchanges left out
+(Run.compute_seconds). The first
 interval of a run (its first step loads or compiles the kernels) is not fitted, and the
 first two steps after a re-split (the same for the new block shapes) are not counted.
 
@@ -160,6 +163,7 @@ class Balancer:
         self._seen = self._widths(run.grid.cuts)  # block widths whose kernels this process has
         self.initial_cuts = [list(c) for c in run.grid.cuts]  # the run's first (initial_cuts or equal)
         self._pending_cold = False
+        self._previous = None  # (seconds per rank, steps) of the last interval on the current cuts
         self._trend = {}  # axis -> (step, plane counts) at the last check (look-ahead of the cuts)
         self._mark()
 
@@ -330,6 +334,13 @@ class Balancer:
             self.model.observe(C, steps, S)
             self.measured.append((steps, measured))
         self._warmup = False
+        # the decision reads the last two intervals on these cuts: a rank that lost its core
+        # for a while in one interval (this VM's neighbours) does not move the cuts alone
+        S1, steps1 = S, steps
+        if usable and self._previous is not None:
+            S1, steps1 = S + self._previous[0], steps + self._previous[1]
+            measured = B.imbalance(S1)
+        self._previous = (S, steps) if usable else None
         self.model.fit()
         self._mark()
         self._record()
@@ -352,7 +363,7 @@ class Balancer:
             now = self.model.costs(counts_now[a])
             costs = self.model.costs(self.ahead(a, step, counts_now[a], half))
             if usable:
-                costs = costs * self._corrected(now, a, S / steps)
+                costs = costs * self._corrected(now, a, S1 / steps1)
             zcap = run.grid.z_capacity if a == 2 else None
             cut = B.new_cuts(costs, p, min(self.min_width(), run.grid.global_shape[a] // p), zcap)
             new[a] = cut
@@ -367,12 +378,13 @@ class Balancer:
             return None
         # the saving from the measured imbalance (the model's prediction of the current cuts
         # is diluted by its fixed time) to the predicted one
-        gain, cost = self.worth(step, new, S.max() / steps if usable else 0.0, max(measured, pred_old), pred_new)
+        gain, cost = self.worth(step, new, S1.max() / steps1 if usable else 0.0, max(measured, pred_old), pred_new)
         if not self.force and gain <= cost:
             self.skipped += 1
             return None
         secs = run.resplit(new)
         self.seconds += secs
+        self._previous = None
         cold = comm.allgather(self._cold_shape())
         self._seen.update(self._widths(new))
         self._pending_cold = any(cold)
