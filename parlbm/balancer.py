@@ -164,6 +164,7 @@ class Balancer:
         self.initial_cuts = [list(c) for c in run.grid.cuts]  # the run's first (initial_cuts or equal)
         self._pending_cold = False
         self._previous = None  # (seconds per rank, steps) of the last interval on the current cuts
+        self._planes_cache = (None, None)  # ((step, axis), this block's plane counts)
         self._trend = {}  # axis -> (step, plane counts) at the last check (look-ahead of the cuts)
         self._mark()
 
@@ -180,15 +181,19 @@ class Balancer:
 
     def _block_planes(self, axis):
         """Cells of each kind (the flags) in every interior plane of this block along `axis`:
-        (width, 5) int64 (None without a fluid). One pass over the flags (a kernel)."""
+        (width, 5) int64 (None without a fluid). One pass over the flags (a kernel, ~1 ms for
+        600k cells), once per axis and step (a check reads them several times)."""
         fl = self.run.fluid
         if fl is None:
             return None
         from parlbm.kernels.boundary import plane_kind_counts
 
-        out = np.zeros((int(self.run.sub.shape[axis]), 5), np.int64)
-        plane_kind_counts(fl.flag, self._KIND_OF, int(axis), out)
-        return out
+        key = (self.run.sim.step, int(axis))
+        if self._planes_cache[0] != key:
+            out = np.zeros((int(self.run.sub.shape[axis]), 5), np.int64)
+            plane_kind_counts(fl.flag, self._KIND_OF, int(axis), out)
+            self._planes_cache = (key, out)
+        return self._planes_cache[1]
 
     def _positions(self):
         g = self.run.granular
@@ -196,7 +201,8 @@ class Balancer:
 
     def _counts(self):
         """This rank's cells of each kind and particles."""
-        planes = self._block_planes(2)
+        axes = [a for a in range(3) if self.run.grid.dims[a] > 1]
+        planes = self._block_planes(axes[0] if axes else 2)  # the planes a check counts anyway
         c = np.zeros(len(KINDS))
         if planes is not None:
             c[:5] = planes.sum(axis=0)
@@ -385,6 +391,7 @@ class Balancer:
         secs = run.resplit(new)
         self.seconds += secs
         self._previous = None
+        self._planes_cache = (None, None)  # the old block's
         cold = comm.allgather(self._cold_shape())
         self._seen.update(self._widths(new))
         self._pending_cold = any(cold)
