@@ -14,6 +14,7 @@ import itertools
 import os
 import time
 
+import numba
 import numpy as np
 from mpi4py import MPI
 
@@ -215,6 +216,12 @@ class HaloExchange:
         for dst, src in self._unpack["fwd"]:
             np.copyto(dst, src)
 
+    def copy_local(self):
+        """The ghosts whose source is this block (periodic images on an axis with one block):
+        what start() does besides the messages (for a SelectedHalo that sends those)."""
+        for dst, src in self._local["fwd"]:
+            np.copyto(dst, src)
+
     def exchange(self):
         """``start()`` then ``finish()``. Collective over the grid's communicator."""
         self.start()
@@ -231,3 +238,130 @@ class HaloExchange:
             np.add(dst, src, out=dst)
         for view in self._zero:
             view[...] = 0
+
+
+def _flat_cells(gshape, region):
+    """Flat indices (x fastest) of the cells of `region` (slices of the ghosted box), x
+    fastest then y then z: the order both sides of a message walk their regions in."""
+    i, j, k = (np.arange(s.start, s.stop, dtype=np.int64) for s in region)
+    nx, ny = int(gshape[0]), int(gshape[1])
+    return (i[:, None, None] + nx * (j[None, :, None] + ny * k[None, None, :])).ravel(order="F")
+
+
+@numba.njit(cache=True)
+def _pack_selected(field, base, stride, comps, cells, flag, table, buf):
+    """Components `comps` (field[base + c * stride + x]) of the cells x of `cells` whose flag
+    passes `table`, cell by cell, into buf; returns the values written."""
+    n = 0
+    for t in range(cells.shape[0]):
+        x = cells[t]
+        if table[flag[x]]:
+            for c in range(comps.shape[0]):
+                buf[n] = field[base + comps[c] * stride + x]
+                n += 1
+    return n
+
+
+@numba.njit(cache=True)
+def _unpack_selected(field, base, stride, comps, cells, flag, table, buf):
+    """_pack_selected's inverse on the receiving side (its ghost cells, its flags)."""
+    n = 0
+    for t in range(cells.shape[0]):
+        x = cells[t]
+        if table[flag[x]]:
+            for c in range(comps.shape[0]):
+                field[base + comps[c] * stride + x] = buf[n]
+                n += 1
+    return n
+
+
+@numba.njit(cache=True)
+def _copy_selected(field, base, stride, comps, src, dst, flag, table):
+    """field[base + c * stride + dst[t]] = field[base + c * stride + src[t]] for c in comps,
+    where the flag of src[t] passes `table`."""
+    for t in range(src.shape[0]):
+        if table[flag[src[t]]]:
+            for c in range(comps.shape[0]):
+                o = base + comps[c] * stride
+                field[o + dst[t]] = field[o + src[t]]
+
+
+class SelectedHalo:
+    """Ghost exchange with the other ranks of a flat field with components (value of
+    component c of flat cell x at ``field[base + c * stride + x]``; cells of the ghosted
+    block, x fastest) that sends, of each side's layer, only the cells whose flag passes
+    ``table`` (uint8, 256 entries: send a cell of flag f when table[f]). The receiver unpacks
+    into its ghost cells whose flag passes: the flags of its ghost layer must be the sender's
+    flags of those cells when it finishes (the flags travelled first, or the selection does
+    not change under what happened to them since). The ghosts of the other cells keep what
+    they held: only for fields whose readers never read them (the free surface's
+    populations of gas cells, moments of non-liquid cells). Neighbours that are this rank (a
+    periodic axis with one block) get the same cells copied in start(); ``local=False``
+    leaves them to the caller (e.g. HaloExchange.copy_local, or kernels that write them).
+
+    ``stencil`` (Q, 3) selects per side the components that cross it (HaloExchange's rule);
+    ``ncomp`` without it: all. ``base`` may change between exchanges (``start(base)``: the
+    population copy of the step). A message's size is checked against the receiver's count
+    of passing ghosts (a RuntimeError names the side)."""
+
+    CHECKPOINT_COVERAGE = {"_base": "scratch of one exchange (the copy of the step)",
+                           "_requests": "scratch of one exchange"}
+
+    def __init__(self, subdomain, field, stride, flag, table, *, stencil=None, ncomp=None, tag_offset=0,
+                 local=True):
+        grid, gshape = subdomain.grid, subdomain.ghosted_shape
+        self.comm, self.field, self.stride = grid.comm, field, int(stride)
+        self.flag, self.table = flag, np.ascontiguousarray(table, dtype=np.uint8)
+        if self.table.shape != (256,):
+            raise ValueError("table: 256 entries, one per flag value")
+        shape, me = subdomain.shape, grid.rank
+        self._send, self._recv = [], []  # (peer, tag, comps, cells, buffer)
+        self._local = []  # (comps, source cells, ghost cells) of the images within the block
+        for d in OFFSETS:
+            qs = (np.arange(int(ncomp)) if stencil is None else selected_components(stencil, d)).astype(np.int64)
+            dest, source = grid.neighbour(d), grid.neighbour(tuple(-s for s in d))
+            md = tuple(-s for s in d)
+            if len(qs) and dest == me and local:
+                self._local.append((qs, _flat_cells(gshape, _region(shape, d, False)),
+                                    _flat_cells(gshape, _region(shape, md, True))))
+            if len(qs) == 0 or dest == me:
+                continue
+            tag = tag_offset + _INDEX[md]
+            size = len(qs) * int(np.prod([1 if s else int(n) for n, s in zip(shape, d)]))
+            if dest != MPI.PROC_NULL:
+                cells = _flat_cells(gshape, _region(shape, d, False))
+                self._send.append((dest, tag, qs, cells, np.empty(size, field.dtype)))
+            if source != MPI.PROC_NULL:
+                cells = _flat_cells(gshape, _region(shape, md, True))
+                self._recv.append((source, tag, qs, cells, np.empty(size, field.dtype)))
+        self._requests, self._base = None, 0
+
+    def start(self, base=0):
+        """Post the receives, pack and send the selected cells of the boundary layers."""
+        if self._requests is not None:
+            raise RuntimeError("SelectedHalo.start() called twice without finish()")
+        self._base = int(base)
+        reqs = [self.comm.Irecv(buf, source=src, tag=tag) for src, tag, _, _, buf in self._recv]
+        for dst, tag, qs, cells, buf in self._send:
+            n = _pack_selected(self.field, self._base, self.stride, qs, cells, self.flag, self.table, buf)
+            reqs.append(self.comm.Isend(buf[:n], dest=dst, tag=tag))
+        for qs, src, dst in self._local:
+            _copy_selected(self.field, self._base, self.stride, qs, src, dst, self.flag, self.table)
+        self._requests = reqs
+
+    def finish(self):
+        """Wait for the messages and unpack them into the ghosts whose flag passes."""
+        if self._requests is None:
+            raise RuntimeError("SelectedHalo.finish() called without start()")
+        reqs, self._requests = self._requests, None
+        if not reqs:
+            return
+        statuses = [MPI.Status() for _ in reqs]
+        while not MPI.Request.Testall(reqs, statuses):
+            os.sched_yield() if SPIN_ONLY else time.sleep(2e-5)
+        for (src, tag, qs, cells, buf), st in zip(self._recv, statuses):
+            got = st.Get_count(MPI.BYTE) // buf.itemsize
+            n = _unpack_selected(self.field, self._base, self.stride, qs, cells, self.flag, self.table, buf)
+            if n != got:
+                raise RuntimeError(f"SelectedHalo: {got} values came from rank {src} (tag {tag}), "
+                                   f"its {n} selected ghosts here expected as many: the flags differ")

@@ -121,6 +121,7 @@ class Fluid:
             self.relax = LocalTau(self.shape, self.layout, rheology, prefetch)
         self.kernels = self.relax.kernels
         self.halos = [HaloExchange(sub, self.copy(p), stencil=C) for p in (0, 1)]
+        self.selected = None  # a SelectedHalo for the messages of the step's halo (select_halo)
         self.wrap = NO_WRAP  # the axes whose periodic images the kernels write (kernel_wrap)
         self.rebuild(links)
         self.forces = np.zeros((len(table.kind), 3))
@@ -207,13 +208,33 @@ class Fluid:
         self.wrap = np.array([int(grid.periodic[a] and grid.dims[a] == 1) for a in range(3)] + [self.shape[2]],
                              dtype=np.int64)
 
+    def select_halo(self, flag_flat, table):
+        """From now on the step's halo (start / finish) sends to the other ranks only the
+        cells whose flag passes `table` (decomposition.halo.SelectedHalo; the ghosts of the
+        others keep what they held), e.g. not the gas cells of a free surface, whose slots
+        are written by the interface cells before any cell pulls from them. The flags of the
+        ghost layer must have travelled when the halo finishes. prepare() still sends all.
+        No-op without other ranks. Local."""
+        from decomposition.halo import SelectedHalo
+
+        sel = SelectedHalo(self.sub, self.F, self.GS, flag_flat, table, stencil=C, tag_offset=800, local=False)
+        self.selected = sel if (sel._send or sel._recv) else None
+
     def start(self):
         """Start the population halo exchange of the current copy (finish(): wait for it);
         the images within the block only when the kernels do not write them (kernel_wrap)."""
-        self.halos[self.parity].start(local=not self.wrap.any())
+        if self.selected is None:
+            self.halos[self.parity].start(local=not self.wrap.any())
+            return
+        self.selected.start(self.parity * Q * self.GS)
+        if not self.wrap.any():
+            self.halos[self.parity].copy_local()
 
     def finish(self):
-        self.halos[self.parity].finish()
+        if self.selected is None:
+            self.halos[self.parity].finish()
+        else:
+            self.selected.finish()
 
     def fill_walls(self):
         """Fill the solid slots of the current copy (after its halo exchange, which would

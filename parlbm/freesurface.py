@@ -13,9 +13,9 @@ import numpy as np
 
 from mpi4py import MPI
 
-from decomposition.halo import HaloExchange
+from decomposition.halo import HaloExchange, SelectedHalo
 from parlbm import boundaries
-from parlbm.flags import FLUID, GAS, INTERFACE
+from parlbm.flags import FLUID, GAS, INTERFACE, TO_FLUID, TO_GAS
 from parlbm.kernels import freesurface as kf
 from parlbm.kernels.codegen import cell_strides
 from parlbm.lattice import Q
@@ -23,6 +23,13 @@ from parlbm.lattice import Q
 RHO_GAS = 1.0  # gas pressure in lattice density (surface tension neglected)
 EPS = 1e-3  # conversion thresholds m > (1 + EPS) rho and m < -EPS rho (Thuerey 2007)
 LONELY = 0.1  # stray interface cells: fill above 1 - LONELY without gas, empty below LONELY without fluid
+
+
+def _table(*flags):
+    """uint8[256]: 1 for the given flag values."""
+    t = np.zeros(256, np.uint8)
+    t[list(flags)] = 1
+    return t
 
 
 class FreeSurface:
@@ -56,9 +63,15 @@ class FreeSurface:
         # Moments of the outer interior layer, for new interface cells next to the ghost layer:
         # mom[c * GS + x], at F's copy stride GS (the kernels index both with it)
         self.mom = np.zeros(4 * fl.GS)
-        nx, ny, nz = shape
-        self.h_mom = HaloExchange(sub, self.mom.reshape((4, fl.GS))[:, :G].reshape((4, nz, ny, nx)).transpose(0, 3, 2, 1),
-                                  tag_offset=600)
+        # the moments of the liquid cells only (shell_moments computes no others; mark turns
+        # interface cells into TO_FLUID / TO_GAS, so the sender's and the receiver's selection
+        # agree whether the marks travelled first or not)
+        self.h_mom = SelectedHalo(sub, self.mom, fl.GS, self.flat["flag"], _table(FLUID, INTERFACE, TO_FLUID, TO_GAS),
+                                  ncomp=4, tag_offset=600)
+        # the population halo of the step leaves out the gas cells (their slots are written
+        # by the interface cells' reconstruction before any cell pulls from them); it finishes
+        # after the flags of the conversions (phases.TimeStep joins the two)
+        fl.select_halo(self.flat["flag"], 1 - _table(GAS))
         # Sides whose ghost layer is exchanged: there the outer layer's moments are needed.
         self.mom_sides = np.array([sub.grid.neighbour(tuple((1 if h else -1) if b == a else 0 for b in range(3)))
                                    != MPI.PROC_NULL for a in range(3) for h in (0, 1)])

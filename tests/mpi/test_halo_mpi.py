@@ -135,3 +135,66 @@ def test_two_blocks_on_periodic_axis_distinguish_sides():
     lo, hi = arr[0, 1:-1, 1:-1], arr[-1, 1:-1, 1:-1]
     want_lo, want_hi = (4.0, 3.0) if COMM.rank == 0 else (2.0, 1.0)
     check_all(bool((lo == want_lo).all() and (hi == want_hi).all()), "periodic pair sides")
+
+
+def _flat_field(sub, ncomp, sentinel):
+    """A flat field, component c of flat cell x (x fastest) at c * G + x, sentinel ghosts and
+    f_float(global index, c) inside; and its (ncomp, nx, ny, nz) view."""
+    nx, ny, nz = sub.ghosted_shape
+    G = nx * ny * nz
+    field = np.full(ncomp * G, sentinel)
+    a = field.reshape((ncomp, nz, ny, nx)).transpose(0, 3, 2, 1)
+    gi, gj, gk = sub.global_index_grids()
+    for q in range(ncomp):
+        a[q, 1:-1, 1:-1, 1:-1] = f_float(gi, gj, gk, q)[1:-1, 1:-1, 1:-1]
+    return field, a
+
+
+@pytest.mark.parametrize("periodic", [(False, False, False), (True, True, True), (True, False, True)])
+@pytest.mark.parametrize("stencil", [None, D3Q19])
+def test_selected_halo_sends_the_cells_whose_flag_passes(periodic, stencil):
+    """SelectedHalo: a ghost whose flag passes holds its owner's value (as HaloExchange would
+    give it), any other ghost keeps what it held; the flags of a cell are the same on its
+    owner and in the neighbours' ghosts (a pattern of the global index)."""
+    from decomposition.halo import SelectedHalo
+
+    table = np.zeros(256, np.uint8)
+    table[[1, 3]] = 1
+    for dims in all_dims(COMM.size):
+        sub = Subdomain(ProcessGrid(COMM, SHAPE, periodic, dims))
+        ncomp = 19 if stencil is not None else 4
+        field, a = _flat_field(sub, ncomp, -7.0)
+        gi, gj, gk = sub.global_index_grids(wrapped=True)
+        flag = np.asfortranarray(((gi + 2 * gj + 3 * gk) % 4).astype(np.uint8))
+        dense = a.copy()
+        HaloExchange(sub, dense, stencil).exchange()
+        h = SelectedHalo(sub, field, a.shape[1] * a.shape[2] * a.shape[3], flag.ravel(order="K"), table,
+                         stencil=stencil, ncomp=ncomp, tag_offset=50)
+        h.start()
+        h.finish()
+        passes = table[flag].astype(bool)[None]
+        want = np.where(passes, dense, -7.0)
+        want[:, 1:-1, 1:-1, 1:-1] = dense[:, 1:-1, 1:-1, 1:-1]
+        check_all(np.array_equal(a, want), f"selected halo dims={dims} periodic={periodic}")
+
+
+def test_selected_halo_says_when_the_flags_of_sender_and_receiver_differ():
+    """z slabs: every rank but the lowest gets a message from below into its low ghost plane;
+    with those ghosts' flags not the sender's the count of values differs: a RuntimeError."""
+    from decomposition.halo import SelectedHalo
+
+    table = np.zeros(256, np.uint8)
+    table[1] = 1
+    sub = Subdomain(ProcessGrid(COMM, (4, 3, 2 * COMM.size), (False, False, False), (1, 1, COMM.size)))
+    field, a = _flat_field(sub, 4, -7.0)
+    gi, gj, gk = sub.global_index_grids(wrapped=True)
+    flag = np.asfortranarray(((gi + gj + gk) % 2).astype(np.uint8))
+    flag[:, :, 0] = 1  # not what the rank below has there
+    h = SelectedHalo(sub, field, a[0].size, flag.ravel(order="K"), table, ncomp=4)
+    h.start()
+    try:
+        h.finish()
+        raised = False
+    except RuntimeError as exc:
+        raised = "the flags differ" in str(exc)
+    check_all(raised == (COMM.rank > 0), "count check")
