@@ -146,15 +146,13 @@ class Links:
         # outflow links the source cell s = y + n and the mirrored direction (g_src, g_qs)
         kept = self._kept_planes(reuse)
         if kept is None:
-            parts = [self._found(flat_flag, flat_bid, 1, nz - 1)]
+            found = self._found(flat_flag, flat_bid, 1, nz - 1)
+            (self.x, self.q, self.bid, self.g_x, self.g_code, self.g_src, self.g_qs) = found[:7]
+            self.g_cell_start = np.concatenate([found[7], [found[3].size]]).astype(np.int64)
         else:  # cell order, then direction: the planes below the kept ones, those, the planes above
             old, shift, ka, kb_ = kept
-            parts = [self._found(flat_flag, flat_bid, 1, ka), self._taken(old, shift, ka, kb_),
-                     self._found(flat_flag, flat_bid, kb_, nz - 1)]
-        (self.x, self.q, self.bid, self.g_x, self.g_code, self.g_src,
-         self.g_qs) = (np.concatenate([p[i] for p in parts]) if len(parts) > 1 else parts[0][i] for i in range(7))
-        ends = np.cumsum([0] + [p[3].size for p in parts])
-        self.g_cell_start = np.concatenate([p[7] + e for p, e in zip(parts, ends)] + [ends[-1:]]).astype(np.int64)
+            self._assemble(self._found(flat_flag, flat_bid, 1, ka), old, shift, ka, kb_,
+                           self._found(flat_flag, flat_bid, kb_, nz - 1))
         self.kind = table.kind[self.bid]
         # fill(): the no-slip links as runs of consecutive link cells per direction (a copy
         # each, kernels.boundary.fill_no_slip_runs), the other kinds per cell (fill_links).
@@ -213,16 +211,42 @@ class Links:
                                t.face_inward, MIRROR, flat_flag, src, qs, *g, starts)
         return (x, q, b, *g, starts[:ncell])
 
-    def _taken(self, old, shift, ka, kb_):
-        """_found's arrays of this block's interior planes ka <= k < kb from `old`, whose plane
-        k + shift each is: the same links, their cells (and source cells) shifted by the planes."""
+    def _assemble(self, low, old, shift, ka, kb_, high):
+        """The per-link arrays from the links `low` found below plane ka, those of `old` for
+        this block's interior planes ka <= k < kb (its planes k + shift: the same links, their
+        cells and source cells shifted by the planes), and `high` found from plane kb on:
+        written once into arrays of the whole length (a re-split's copy of the kept planes'
+        links is bandwidth-bound; shifted copies and then a concatenation took twice as long)."""
         d = shift * self.sz
         lo, hi = np.searchsorted(old.x, [(ka + shift) * self.sz, (kb_ + shift) * self.sz])
         glo, ghi = np.searchsorted(old.g_x, [(ka + shift) * self.sz, (kb_ + shift) * self.sz])
         clo, chi = np.searchsorted(old.g_cell_start[:-1], [glo, ghi])
-        g_src = old.g_src[glo:ghi]
-        return (old.x[lo:hi] - d, old.q[lo:hi], old.bid[lo:hi], old.g_x[glo:ghi] - d, old.g_code[glo:ghi],
-                np.where(g_src >= 0, g_src - d, g_src), old.g_qs[glo:ghi], old.g_cell_start[clo:chi] - glo)
+        n0, n1 = low[0].size, low[0].size + (hi - lo)
+        g0, g1 = low[3].size, low[3].size + (ghi - glo)
+        n, ng = n1 + high[0].size, g1 + high[3].size
+        kept = (old.x[lo:hi], old.q[lo:hi], old.bid[lo:hi], old.g_x[glo:ghi], old.g_code[glo:ghi],
+                old.g_src[glo:ghi], old.g_qs[glo:ghi])
+        out = []
+        for i, a in enumerate(kept):
+            size, (s0, s1) = (n, (n0, n1)) if i < 3 else (ng, (g0, g1))
+            o = np.empty(size, np.int64)
+            o[:s0] = low[i]
+            if i in (0, 3):
+                np.subtract(a, d, out=o[s0:s1])
+            elif i == 5:
+                kb.shift_cells(a, d, o[s0:s1])  # -1: no source cell
+            else:
+                o[s0:s1] = a
+            o[s1:] = high[i]
+            out.append(o)
+        (self.x, self.q, self.bid, self.g_x, self.g_code, self.g_src, self.g_qs) = out
+        starts = np.empty(low[7].size + (chi - clo) + high[7].size + 1, np.int64)
+        c0, c1 = low[7].size, low[7].size + (chi - clo)
+        starts[:c0] = low[7]
+        np.subtract(old.g_cell_start[clo:chi], glo - g0, out=starts[c0:c1])
+        np.add(high[7], g1, out=starts[c1:-1])
+        starts[-1] = ng
+        self.g_cell_start = starts
 
     def __len__(self):
         return int(self.x.size)

@@ -62,7 +62,7 @@ class FreeSurface:
         G = fl.G
         # Moments of the outer interior layer, for new interface cells next to the ghost layer:
         # mom[c * GS + x], at F's copy stride GS (the kernels index both with it)
-        self.mom = np.zeros(4 * fl.GS)
+        self.mom = np.empty(4 * fl.GS)  # read only where written (shell_moments, the selected halo)
         # the moments of the liquid cells only (shell_moments computes no others; mark turns
         # interface cells into TO_FLUID / TO_GAS, so the sender's and the receiver's selection
         # agree whether the marks travelled first or not)

@@ -176,6 +176,14 @@ def vector_runs(run_start, run_len, n, width, out_start, out_len):
 
 
 @numba.njit(cache=True)
+def shift_cells(src, d, out):
+    """out = src - d where src >= 0, else src (a cell index or -1 for none)."""
+    for t in range(src.shape[0]):
+        v = src[t]
+        out[t] = v - d if v >= 0 else v
+
+
+@numba.njit(cache=True)
 def plane_kind_counts(flag, kind_of, axis, out):
     """Adds to out[p, kind_of[flag]] one per interior cell of the ghosted flag field (3-D, x
     fastest) in its plane p along `axis` (0 .. interior width - 1): the load balancer's cell
