@@ -129,17 +129,21 @@ def redistribute_fields(comm, fields, old_grid, new_grid):
     return out
 
 
-def shift_planes(comm, F, base, spare, ncomp, stride, plane, old_z, new_z):
-    """Move a field stored z slowest from the old z slabs to the new ones in place (a z
-    re-split whose blocks keep their x and y extents and the allocation): component c of
-    this rank's block is F[base + c stride:], one ghost plane, then its interior planes of
-    `plane` elements each. `spare`: the offset of an equal region of F that may be
-    overwritten (the other population copy), which takes the planes from the other ranks
-    while those that stay move. `old_z`, `new_z`: every rank's interior z extent (global
-    (lo, hi)) before and after. Ghost planes are left as they are (the caller exchanges them).
+def shift_planes(comm, F, base, spare, ncomp, stride, plane, old_z, new_z, new_base=None):
+    """Move a field stored z slowest from the old z slabs to the new ones within its buffer
+    `F` (a z re-split whose blocks keep their x and y extents and the allocation): component
+    c of this rank's block is F[base + c stride:], one ghost plane, then its interior planes
+    of `plane` elements each; on the new block it is F[new_base + c stride:] (None: `base`).
+    `spare`: the offset of an equal region of F that may be overwritten (the other population
+    copy), which takes the planes from the other ranks while they travel. `old_z`, `new_z`:
+    every rank's interior z extent (global (lo, hi)) before and after. When new_base - base is
+    the shift of the block's first plane (new_z - old_z of this rank, in planes), the planes
+    the rank keeps are where the new block wants them and do not move: only the planes that
+    change hands are copied. Ghost planes are left as they are (the caller exchanges them).
     The messages go from F to F (MPI vector types over the components). Collective."""
     from decomposition.halo import wait_yielding
 
+    new_base = base if new_base is None else int(new_base)
     size, me = comm.Get_size(), comm.Get_rank()
     (o0, o1), (n0, n1) = old_z[me], new_z[me]
     elem = {np.dtype(np.float64): MPI.DOUBLE, np.dtype(np.float32): MPI.FLOAT}[F.dtype]
@@ -165,14 +169,19 @@ def shift_planes(comm, F, base, spare, ncomp, stride, plane, old_z, new_z):
     for t in types:
         t.Free()
     lo, hi = max(o0, n0), min(o1, n1)
-    if lo < hi and o0 != n0:  # the planes that stay
+    if lo < hi and new_base + (lo - n0 + 1) * plane != base + (lo - o0 + 1) * plane:  # the planes that stay
+        if new_base != base:
+            raise ValueError("shift_planes: a new base other than the old one must keep the planes in place")
         for c in range(ncomp):
             at = base + c * stride
             _move(F, at + (lo - n0 + 1) * plane, at + (lo - o0 + 1) * plane, (hi - lo) * plane)
+    # from the spare copy to their places; where the two ranges meet (the block's copy moved
+    # towards the spare one), the components are taken from the near end first
+    order = range(ncomp) if new_base < spare else reversed(range(ncomp))
     for lo, hi in got:
-        for c in range(ncomp):
+        for c in order:
             d, n = (lo - n0 + 1) * plane + c * stride, (hi - lo) * plane
-            F[base + d:base + d + n] = F[spare + d:spare + d + n]
+            F[new_base + d:new_base + d + n] = F[spare + d:spare + d + n]
 
 
 def _move(F, dst, src, n):

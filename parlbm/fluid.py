@@ -73,10 +73,10 @@ class Fluid:
     def __init__(self, sub, flag, bid, table, tau, collision="trt", gravity=(0.0, 0.0, 0.0),
                  dtype=np.float64, magic=TRT_MAGIC, rheology=None, buffer=None, links=None):
         """`rheology`: a parlbm.rheology.Rheology (the local relaxation time of the rheology /
-        LES phase, parlbm.rheology.LocalTau) or None (one tau, ConstantTau). `buffer`: an
-        array to hold the populations when it has their size and dtype (a re-split passes the
-        last block's: its pages are mapped already; what it holds is overwritten by the state
-        loaded next), else they get a new one. `links`: the wall links of the last block and
+        LES phase, parlbm.rheology.LocalTau) or None (one tau, ConstantTau). `buffer`: the
+        buffer of the last block's populations (a re-split's: its pages are mapped already, and
+        shift_planes has put this block's current copy at its offset, z_offset), taken when it
+        has this block's size and dtype, else they get a new one. `links`: the wall links of the last block and
         its plane shift, whose links of planes both blocks have are taken (boundaries.Links'
         `reuse`)."""
         self.sub = sub
@@ -95,15 +95,25 @@ class Fluid:
         self.tau = tau
         self.g = tuple(float(v) for v in gravity)
         size = 2 * Q * self.GS
-        if buffer is not None and buffer.dtype == self.dtype and buffer.size == size and buffer.ndim == 1:
-            self.F = buffer
+        # With a z capacity the populations sit in a longer buffer at an offset of as many
+        # planes as the block's first interior plane is from the domain's (z_offset): a z
+        # re-split then leaves the planes a rank keeps where they are, in both copies, and
+        # moves only the planes that change hands (decomposition.redistribute.shift_planes);
+        # the buffer is longer than the two copies by a plane of cells per z plane of the
+        # domain (a few per cent of the populations).
+        self.offset = self.z_offset(sub)
+        total = size + (self.shape[0] * self.shape[1] * int(sub.grid.global_shape[2]) if self.GS > self.G else 0)
+        if (buffer is not None and buffer.dtype == self.dtype and buffer.ndim == 1 and buffer.size == total
+                and self.offset + size <= total):
+            self.buffer = buffer
         else:
-            self.F = np.zeros(size, dtype=self.dtype)
+            self.buffer = np.zeros(total, dtype=self.dtype)
             if self.GS > self.G:
                 # touched now, not when a re-split first moves planes into the capacity
                 # (page faults: 72 of the first re-split's 138 ms on the dam break of
                 # `parlbm bench --only balance_on`); the memory is the run's in any case
-                self.F.fill(0.0)
+                self.buffer.fill(0.0)
+        self.F = self.buffer[self.offset:self.offset + size]  # what every kernel takes
         # lattice mass that came in through open faces (this rank), an exact integer in units
         # of 2^-kernels.boundary.INFLOW_EXP (Links.inflow): rank-invariant sums
         self.boundary_inflow = 0
@@ -176,6 +186,13 @@ class Fluid:
             self.run_start, self.run_len = run_start, run_len
         self.run_chunk = boundaries.run_chunks(self.run_len)
         self.fluid_cells = int(fluid_cells)
+
+    @staticmethod
+    def z_offset(sub):
+        """The offset of a block's populations in their buffer (elements): its first interior
+        z plane's global index times the cells of a plane, with a z capacity; else 0."""
+        nx, ny, _ = sub.ghosted_shape
+        return int(sub.start[2]) * nx * ny if sub.copy_cells > int(np.prod(sub.ghosted_shape)) else 0
 
     def copy(self, p):
         """View of population copy p as [q, i, j, k] (ghosted; cells stored x fastest)."""

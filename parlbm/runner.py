@@ -168,6 +168,7 @@ class Run:
     def _resplit(self, cuts):
         from decomposition.migration import Migrator
         from decomposition.redistribute import redistribute, shift_planes
+        from parlbm.fluid import Fluid
         from parlbm.lattice import Q
 
         comm = self.comm
@@ -175,7 +176,7 @@ class Run:
         new = ProcessGrid(comm, old.global_shape, old.periodic, old.dims, cuts, z_capacity=old.z_capacity)
         owners = Migrator(new, self.scene.domain.dx).owners if self.granular is not None else None
         state = self.state()
-        buffer = self.fluid.F if self.fluid is not None else None
+        buffer = self.fluid.buffer if self.fluid is not None else None
         me = comm.Get_rank()
         was, now = old.extent(old.coords_of(me)), new.extent(new.coords_of(me))
         # the wall links of the planes this rank keeps (boundaries.Links' `reuse`)
@@ -186,9 +187,13 @@ class Run:
             fl = self.fluid
             del state["fluid/f"]
             parity, plane = fl.parity, fl.shape[0] * fl.shape[1]
-            shift_planes(comm, fl.F, parity * Q * fl.GS, (1 - parity) * Q * fl.GS, Q, fl.GS, plane,
-                         [old.extent(old.coords_of(r))[2] for r in range(comm.Get_size())],
-                         [new.extent(new.coords_of(r))[2] for r in range(comm.Get_size())])
+            # the new block's populations at their offset in the buffer (Fluid.z_offset): the
+            # planes this rank keeps stay where they are
+            at = Fluid.z_offset(Subdomain(new))
+            shift_planes(comm, fl.buffer, fl.offset + parity * Q * fl.GS, fl.offset + (1 - parity) * Q * fl.GS, Q,
+                         fl.GS, plane, [old.extent(old.coords_of(r))[2] for r in range(comm.Get_size())],
+                         [new.extent(new.coords_of(r))[2] for r in range(comm.Get_size())],
+                         new_base=at + parity * Q * fl.GS)
         state = redistribute(comm, state, old, new, owners)
         laps, exchange = self.timestep.laps, self.timestep.exchange_seconds
         dem_timers = dict(self.granular.timers) if self.granular is not None else None
@@ -198,7 +203,7 @@ class Run:
         self._build_phases(laps, restoring=names, buffer=buffer, links=links)
         del links  # the last block's wall links: freed before the state is loaded
         if in_place:
-            if self.fluid.F is not buffer:
+            if self.fluid.buffer is not buffer or self.fluid.offset != at:
                 raise RuntimeError("re-split: the new blocks did not take the population buffer")
             self.fluid.parity = parity
         self.timestep.exchange_seconds = exchange

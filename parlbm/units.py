@@ -563,6 +563,8 @@ def memory_estimate(scene, params: LatticeParams, ranks: int = 1, dims="auto") -
     transient, source = 0, "set-up"
     if fluid is not None:
         parts["populations"] = 2 * Q * GS * isz
+        if zcap is not None:  # the buffer's planes for the offset of each block (parlbm.fluid.Fluid.z_offset)
+            parts["populations"] += ghosted[0] * ghosted[1] * params.shape[2] * isz
         parts["flags and boundary ids"] = 3 * G
         # wall links: 5 per cell next to a wall or an obstacle (~70 bytes each: 6 int64
         # columns, the no-slip runs, the free-slip and obstacle tables)
