@@ -102,13 +102,14 @@ class Fluid:
         # the buffer is longer than the two copies by a plane of cells per z plane of the
         # domain (a few per cent of the populations).
         self.offset = self.z_offset(sub)
-        total = size + (self.shape[0] * self.shape[1] * int(sub.grid.global_shape[2]) if self.GS > self.G else 0)
+        with_capacity = sub.grid.z_capacity is not None
+        total = size + (self.shape[0] * self.shape[1] * int(sub.grid.global_shape[2]) if with_capacity else 0)
         if (buffer is not None and buffer.dtype == self.dtype and buffer.ndim == 1 and buffer.size == total
                 and self.offset + size <= total):
             self.buffer = buffer
         else:
             self.buffer = np.zeros(total, dtype=self.dtype)
-            if self.GS > self.G:
+            if with_capacity:
                 # touched now, not when a re-split first moves planes into the capacity
                 # (page faults: 72 of the first re-split's 138 ms on the dam break of
                 # `parlbm bench --only balance_on`); the memory is the run's in any case
@@ -192,7 +193,7 @@ class Fluid:
         """The offset of a block's populations in their buffer (elements): its first interior
         z plane's global index times the cells of a plane, with a z capacity; else 0."""
         nx, ny, _ = sub.ghosted_shape
-        return int(sub.start[2]) * nx * ny if sub.copy_cells > int(np.prod(sub.ghosted_shape)) else 0
+        return int(sub.start[2]) * nx * ny if sub.grid.z_capacity is not None else 0
 
     def copy(self, p):
         """View of population copy p as [q, i, j, k] (ghosted; cells stored x fastest)."""

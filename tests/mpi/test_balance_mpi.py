@@ -170,6 +170,13 @@ def z_cut_sets(run, narrow):
     out = [((0, g[0]), (0, g[1]), tuple(c)) for c in (low, high, run.grid.cuts[2])]
     for c in out:
         assert all(narrow <= b - a <= cap for a, b in zip(c[2], c[2][1:])), c
+    # and, where the others keep 4 planes each (3 ranks), the first block as wide as the
+    # capacity: its populations fill their copy stride (no plane to spare) and still sit at
+    # the offset of its first plane in their buffer (parlbm.fluid.Fluid.z_offset)
+    if p > 2 and n - cap >= 4 * (p - 1):
+        full = [0] + np.linspace(cap, n, p).round().astype(int).tolist()
+        assert all(4 <= b - a <= cap for a, b in zip(full, full[1:])) and full[1] - full[0] == cap, full
+        out.append(((0, g[0]), (0, g[1]), tuple(full)))
     return out
 
 
