@@ -124,6 +124,7 @@ COVERAGE = {
     "fs.h_mom.field": "the halo exchange's view of fs.mom",
     "fs.h_mom.flag": "the halo exchange's view of fluid.flag",
     "fluid.selected.field": "the population halo's view of fluid.F",
+    "fluid.buffer": "holds fluid.F (a view of it at fluid.offset): state fluid/f",
     "fluid.selected.flag": "the population halo's view of fluid.flag",
     "sim.step": "clock: root attribute step",
     "sim.wall_start": "timing only",

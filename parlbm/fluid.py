@@ -76,9 +76,9 @@ class Fluid:
         LES phase, parlbm.rheology.LocalTau) or None (one tau, ConstantTau). `buffer`: the
         buffer of the last block's populations (a re-split's: its pages are mapped already, and
         shift_planes has put this block's current copy at its offset, z_offset), taken when it
-        has this block's size and dtype, else they get a new one. `links`: the wall links of the last block and
-        its plane shift, whose links of planes both blocks have are taken (boundaries.Links'
-        `reuse`)."""
+        has this block's size and dtype, else they get a new one. `links`: the wall links of
+        the last block and its plane shift, whose links of planes both blocks have are taken
+        (boundaries.Links' `reuse`)."""
         self.sub = sub
         self.shape = tuple(sub.ghosted_shape)
         self.G = int(np.prod(self.shape))  # cells of the ghosted block
