@@ -75,12 +75,12 @@ def set_wait_policy(comm, threads: int = 1) -> bool:
     return SPIN_ONLY
 
 
-def wait_yielding(requests, spins: int = 50, nap: float = 2e-5):
+def wait_yielding(requests, spins: int = 50, nap: float = 2e-5, statuses=None):
     """MPI.Request.Waitall that gives the core away while it waits: polls with sched_yield,
     after `spins` of them short sleeps (unless SPIN_ONLY). Costs a few microseconds when
-    messages are already there."""
+    messages are already there. `statuses`: MPI.Status objects, one per request, filled."""
     n = 0
-    while not MPI.Request.Testall(requests):
+    while not MPI.Request.Testall(requests, statuses):
         n += 1
         if n < spins or SPIN_ONLY:
             os.sched_yield()
@@ -357,8 +357,7 @@ class SelectedHalo:
         if not reqs:
             return
         statuses = [MPI.Status() for _ in reqs]
-        while not MPI.Request.Testall(reqs, statuses):
-            os.sched_yield() if SPIN_ONLY else time.sleep(2e-5)
+        wait_yielding(reqs, statuses=statuses)
         for (src, tag, qs, cells, buf), st in zip(self._recv, statuses):
             got = st.Get_count(MPI.BYTE) // buf.itemsize
             n = _unpack_selected(self.field, self._base, self.stride, qs, cells, self.flag, self.table, buf)
