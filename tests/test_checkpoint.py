@@ -454,8 +454,9 @@ def _loadable(path):
 
 def test_sigkill_while_writing_keeps_previous_checkpoint(straight, tmp_path):
     """Kill a 2-rank run with SIGKILL at random moments, 8 times: odd trials at a random
-    time, even ones a random 0-15 ms after a checkpoint's temporary folder appears (so the
-    kill lands while it is written, renamed or the old one pruned).  Checkpoints come every
+    time, even ones a random 0-5 ms after a checkpoint's temporary folder appears (so the
+    kill lands while it is written, renamed or the old one pruned; with 0-15 ms a fast
+    minute of the machine let the writes end before half of those kills).  Checkpoints come every
     5 steps.  The newest complete one always loads, every restart makes progress, and the
     last restart finishes with the straight run's results."""
     rng = random.Random(6)
@@ -481,7 +482,7 @@ def test_sigkill_while_writing_keeps_previous_checkpoint(straight, tmp_path):
                     assert p.poll() is None, p.communicate()
                     assert time.monotonic() - t0 < 60
                     time.sleep(0.0005)
-                time.sleep(rng.uniform(0.0, 0.015))
+                time.sleep(rng.uniform(0.0, 0.005))
             during += any(n.startswith(".") for n in os.listdir(root))
         finally:
             os.killpg(p.pid, signal.SIGKILL)
