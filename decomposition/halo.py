@@ -336,6 +336,11 @@ class SelectedHalo:
                 self._recv.append((source, tag, qs, cells, np.empty(size, field.dtype)))
         self._requests, self._base = None, 0
 
+    @property
+    def active(self):
+        """Whether there is anything to exchange (messages or images within the block)."""
+        return bool(self._send or self._recv or self._local)
+
     def start(self, base=0):
         """Post the receives, pack and send the selected cells of the boundary layers."""
         if self._requests is not None:

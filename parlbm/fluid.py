@@ -236,7 +236,7 @@ class Fluid:
         from decomposition.halo import SelectedHalo
 
         sel = SelectedHalo(self.sub, self.F, self.GS, flag_flat, table, stencil=C, tag_offset=800, local=False)
-        self.selected = sel if (sel._send or sel._recv) else None
+        self.selected = sel if sel.active else None
 
     def start(self):
         """Start the population halo exchange of the current copy (finish(): wait for it);
