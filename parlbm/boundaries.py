@@ -156,13 +156,41 @@ class Links:
         self.kind = table.kind[self.bid]
         # fill(): the no-slip links as runs of consecutive link cells per direction (a copy
         # each, kernels.boundary.fill_no_slip_runs), the other kinds per cell (fill_links).
+        # The walls' runs first, then the obstacles': fill() takes the walls' within the rows'
+        # spans of liquid (row_lo, row_hi) and the obstacles' whole, whose momentum exchange
+        # (obstacle_forces_global) also reads the last step's copy, whose slots the cells
+        # wetted since then would otherwise not have (a neighbour's halo values there).
         nos = self.kind == kb.NO_SLIP
-        m = int(nos.sum())
-        run_q, run_start, run_len = (np.empty(m, np.int64) for _ in range(3))
-        nr = kb.direction_runs(self.x, self.q, nos, run_q, run_start, run_len)
-        self.ns_q, self.ns_start, self.ns_len = run_q[:nr].copy(), run_start[:nr].copy(), run_len[:nr].copy()
+        runs = []
+        for take in (nos & (self.bid < FIRST_OBSTACLE), nos & (self.bid >= FIRST_OBSTACLE)):
+            m = int(take.sum())
+            run_q, run_start, run_len = (np.empty(m, np.int64) for _ in range(3))
+            nr = kb.direction_runs(self.x, self.q, take, run_q, run_start, run_len)
+            runs.append((run_q[:nr], run_start[:nr], run_len[:nr]))
+        self.ns_q, self.ns_start, self.ns_len = (np.concatenate([runs[0][i], runs[1][i]]) for i in range(3))
+        self.ns_walls = len(runs[0][0])  # runs [0, ns_walls) are the walls'
         self.ns_chunk = run_chunks(self.ns_len)
-        self.cells = np.arange(self.g_cell_start.size - 1, dtype=np.int64)  # those fill_links visits (a free surface sets it)
+        # The free-slip links with a source cell as runs too (kernels.boundary.fill_slip_runs:
+        # a copy per run from the source cells' or the cells' own slots, no per-link indices);
+        # fill_links then visits only the cells with other links (cell_other), and, with a
+        # free surface, the interface cells (whose free-slip links exchange mass).
+        g_q = self.g_code & 31
+        slip = (((self.g_code >> 5) & 7) == kb.FREE_SLIP) & (self.g_src >= 0)
+        m = int(slip.sum())
+        sl = [np.empty(m, np.int64) for _ in range(5)]
+        nr = kb.slip_runs(self.g_x, g_q, self.g_src, self.g_qs, slip, *sl)
+        self.sl_q, self.sl_qs, self.sl_start, self.sl_len, self.sl_soff = (a[:nr].copy() for a in sl)
+        self.sl_chunk = run_chunks(self.sl_len)
+        self.cell_other = np.empty(self.g_cell_start.size - 1, np.uint8)
+        kb.cells_with_others(self.g_cell_start, slip, self.cell_other)
+        # the link cells fill_links visits (a free surface sets them each step)
+        self.cells = np.flatnonzero(self.cell_other).astype(np.int64)
+        # the span [row_lo, row_hi) of the cells of each row along x (j + ny k) whose runs
+        # fill() takes: all (a free surface sets each row's span of fluid and interface cells
+        # each step, kernels.freesurface.runs_and_interface)
+        nrows = self.shape[1] * self.shape[2]
+        self.row_lo = np.zeros(nrows, np.int64)
+        self.row_hi = np.full(nrows, np.iinfo(np.int64).max, np.int64)
         # The obstacles' links, obstacle by obstacle: those of obstacle o are
         # obstacle_links[obstacle_span[o]:obstacle_span[o + 1]] (indices into x), c_qb of each.
         nobst = len(table.kind) - FIRST_OBSTACLE
@@ -253,15 +281,22 @@ class Links:
 
     def set_cells(self, cells):
         """The cells (indices into the per-cell groups of the non-no-slip links) that fill()
-        visits from now on: a free surface lists the wetted ones each step. Local."""
+        visits from now on with fill_links: a free surface lists the wetted ones with links
+        the runs do not take and the interface ones each step (with row_lo, row_hi: the
+        spans of the rows the runs fill). Local."""
         self.cells = cells
 
     def fill(self, F, base, G, flag):
         """Write the solid slots of copy `base` (see kernels.boundary.fill_links); with a free
         surface attached (`attach_free_surface`), also the wall mass of the interface cells. Local."""
-        kb.fill_no_slip_runs(F, base, G, self.ns_q, self.ns_start, self.ns_len, self.ns_chunk, self.off)
+        nx = self.shape[0]
+        kb.fill_no_slip_runs(F, base, G, self.ns_q, self.ns_start, self.ns_len, self.ns_chunk, self.off,
+                             self.ns_walls, self.row_lo, self.row_hi, nx)
+        flat_flag = flag.ravel(order="K")
+        kb.fill_slip_runs(F, base, G, self.sl_q, self.sl_qs, self.sl_start, self.sl_len, self.sl_soff, self.sl_chunk,
+                          self.off, flat_flag, self.row_lo, self.row_hi, nx)
         kb.fill_links(F, base, G, self.sx, self.sy, self.sz, self.cells, self.g_cell_start, self.g_x, self.g_code,
-                      self.g_src, self.g_qs, self.table.u, self.table.rho, flag.ravel(order="K"), *self.fs_args)
+                      self.g_src, self.g_qs, self.table.u, self.table.rho, flat_flag, *self.fs_args)
 
     fs_args = (False, np.zeros(1), np.zeros(1), 1.0, 0.0, 0.0, 0.0)
 

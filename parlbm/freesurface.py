@@ -140,7 +140,8 @@ class FreeSurface:
         links = fl.links
         nr, ni, nl, nj, ng, nf, nw = kf.runs_and_interface(
             self.shape_arr, self.flat["flag"], self.flag64, merge, self.run_start, self.run_len, self.icells_buf,
-            self.lone_buf, self.joined_buf, self.ghosts_buf, links.cell_x, links.plane_start, links.wet_buf)
+            self.lone_buf, self.joined_buf, self.ghosts_buf, links.cell_x, links.plane_start, links.wet_buf,
+            links.cell_other, links.row_lo, links.row_hi)
         links.set_cells(links.wet_buf[:nw])
         fl.set_runs(self.run_start[:nr], self.run_len[:nr], nf)
         self.icells = self.icells_buf[:ni]

@@ -350,22 +350,116 @@ def direction_runs(x, q, take, run_q, run_start, run_len):
     return first[19]
 
 
+@numba.njit(cache=True)
+def slip_runs(x, q, src, qs, take, run_q, run_qs, run_start, run_len, run_soff):
+    """direction_runs for free-slip links: the links with take[l] (in cell order, then
+    direction) as runs of consecutive cells per direction whose source cells src (at the
+    offset run_soff = src - x) and mirrored directions qs are the same along the run:
+    run_q, run_qs, run_start, run_len, run_soff (capacity: the links taken), direction by
+    direction. Returns the number of runs."""
+    last = np.full(19, -2, np.int64)  # the last cell of each direction's open run
+    lqs = np.full(19, -1, np.int64)
+    lsoff = np.zeros(19, np.int64)
+    cnt = np.zeros(19, np.int64)
+    for l in range(x.size):
+        if take[l]:
+            d = q[l]
+            if x[l] != last[d] + 1 or qs[l] != lqs[d] or src[l] - x[l] != lsoff[d]:
+                cnt[d] += 1
+            last[d], lqs[d], lsoff[d] = x[l], qs[l], src[l] - x[l]
+    first = np.zeros(20, np.int64)
+    for d in range(19):
+        first[d + 1] = first[d] + cnt[d]
+    pos = first[:19].copy() - 1
+    last[:] = -2
+    lqs[:] = -1
+    for l in range(x.size):
+        if take[l]:
+            d = q[l]
+            if x[l] != last[d] + 1 or qs[l] != lqs[d] or src[l] - x[l] != lsoff[d]:
+                pos[d] += 1
+                run_q[pos[d]] = d
+                run_qs[pos[d]] = qs[l]
+                run_start[pos[d]] = x[l]
+                run_soff[pos[d]] = src[l] - x[l]
+                run_len[pos[d]] = 0
+            run_len[pos[d]] += 1
+            last[d], lqs[d], lsoff[d] = x[l], qs[l], src[l] - x[l]
+    return first[19]
+
+
+@numba.njit(cache=True)
+def cells_with_others(cell_start, take, out):
+    """out[c] = 1 where cell c has a link l (cell_start[c] <= l < cell_start[c + 1]) that
+    take[l] leaves out, else 0."""
+    for c in range(out.shape[0]):
+        o = 0
+        for l in range(cell_start[c], cell_start[c + 1]):
+            if not take[l]:
+                o = 1
+                break
+        out[c] = o
+
+
+@numba.njit(inline="always")
+def _row_span(start, length, nx, row_lo, row_hi):
+    """The part [a, b) of the cells start .. start + length - 1 (one row along x) between
+    row_lo and row_hi of their row (flat cells; a >= b: none)."""
+    row = start // nx
+    a = max(start, row_lo[row])
+    b = min(start + length, row_hi[row])
+    return a, b
+
+
 @numba.njit(parallel=True, cache=True)
-def fill_no_slip_runs(F, base, G, run_q, run_start, run_len, chunk, off):
+def fill_no_slip_runs(F, base, G, run_q, run_start, run_len, chunk, off, clipped, row_lo, row_hi, nx):
     """No-slip bounce-back by runs: for run r, the link cells x = run_start[r] + t (t <
     run_len[r]) all have a no-slip link in direction q = run_q[r], and the solid slot
     (q, x - c_q) of copy `base` gets f*_qb(x). off[q] is the flat offset of c_q. A wall
     normal to y or z gives runs as long as the block, so this is a plain copy; fill_links does
     the other kinds. Each slot is written once; threads take chunks of runs [chunk[c],
-    chunk[c + 1]) of about equal link counts. Gas and particle cells get theirs too: nobody
-    pulls them."""
+    chunk[c + 1]) of about equal link counts. A run lies in one row of cells along x (row
+    j + ny k: flat index // nx); of the runs r < `clipped` only the cells x with row_lo <= x
+    < row_hi of the row are filled (a free surface sets these to the span of the row's fluid
+    and interface cells, kernels.freesurface.runs_and_interface: nobody pulls the solid
+    slots of gas cells); the others whole. Particle cells get theirs too: nobody pulls them."""
     for c in numba.prange(chunk.shape[0] - 1):
         for r in range(chunk[c], chunk[c + 1]):
+            if r < clipped:
+                a, b = _row_span(run_start[r], run_len[r], nx, row_lo, row_hi)
+            else:
+                a, b = run_start[r], run_start[r] + run_len[r]
             q = run_q[r]
-            dst = base + q * G - off[q] + run_start[r]
-            src = base + _OPP[q] * G + run_start[r]
-            for t in range(run_len[r]):
-                F[dst + t] = F[src + t]
+            dst = base + q * G - off[q]
+            src = base + _OPP[q] * G
+            for x in range(a, b):
+                F[dst + x] = F[src + x]
+
+
+@numba.njit(parallel=True, cache=True)
+def fill_slip_runs(F, base, G, run_q, run_qs, run_start, run_len, run_soff, chunk, off, flag, row_lo, row_hi,
+                   nx):
+    """Free-slip links by runs (slip_runs), of the cells x between row_lo and row_hi of
+    their row (fill_no_slip_runs): the solid slot (q, x - c_q) of copy `base` gets f_qs(s)
+    of the source cell s = x + run_soff when s is fluid or interface now, else f*_qb(x)
+    (no-slip), as fill_links does for a fluid cell. fill_links runs after it for the
+    interface cells, whose free-slip links exchange mass and may be reconstructed from the
+    gas (the values written here are then replaced); gas and particle cells in the span get
+    values nobody pulls."""
+    for c in numba.prange(chunk.shape[0] - 1):
+        for r in range(chunk[c], chunk[c + 1]):
+            a, b = _row_span(run_start[r], run_len[r], nx, row_lo, row_hi)
+            q = run_q[r]
+            soff = run_soff[r]
+            dst = base + q * G - off[q]
+            mirrored = base + run_qs[r] * G + soff
+            bounced = base + _OPP[q] * G
+            for x in range(a, b):
+                f = flag[x + soff]
+                if f == FLUID or f == INTERFACE:
+                    F[dst + x] = F[mirrored + x]
+                else:
+                    F[dst + x] = F[bounced + x]
 
 
 @numba.njit(parallel=True, cache=True)

@@ -605,7 +605,7 @@ def _scan_row(flag, flag64, merge, row, nx, sx, sy, sz, run_start, run_len, icel
 
 @numba.njit(parallel=True, cache=True)
 def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, lone, joined, ghosts, cell_x,
-                       plane_start, wet):
+                       plane_start, wet, other, row_lo, row_hi):
     """Runs along x of the cells the generated kernels stream and collide, the list of
     INTERFACE cells (interior), in (k, j, i) order, and the INTERFACE cells of the ghost
     layer. `flag64` views the flags' first len // 8 * 8 bytes as uint64. Runs hold FLUID
@@ -616,8 +616,10 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
     (runs, interface cells, lone cells, joined cells, ghost interface cells, fluid cells,
     wetted link cells). The wetted link cells: the indices c of the link cells (flat cell
     cell_x[c], sorted; those of plane k are [plane_start[k], plane_start[k + 1])) that are
-    FLUID or INTERFACE, into wet (as long as cell_x): Links.fill visits only those, so its
-    threads share the wetted walls, not the walls of the whole block.
+    INTERFACE, or FLUID with other[c] (links that Links' runs do not take), into wet (as long
+    as cell_x): Links.fill's fill_links visits only those. row_lo, row_hi [j + ny k] (interior
+    rows): the span of flat cells from the row's first FLUID or INTERFACE cell to its last
+    (0, 0 without): the cells whose wall runs Links.fill fills.
     Threads scan z-planes into their own parts of the arrays, which are then compacted."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     sx, sy, sz = 1, nx, nx * ny
@@ -630,8 +632,20 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
         nj = ni
         nf = 0
         for j in range(1, ny - 1):
+            nr0, ni0 = nr, ni
             nr, ni, nl, nj, nf = _scan_row(flag, flag64, merge, nx * (j + ny * k), nx, sx, sy, sz, run_start,
                                            run_len, icells, lone, joined, nr, ni, nl, nj, nf)
+            # the span of the row's liquid: its runs hold its FLUID cells, icells its INTERFACE ones
+            lo, hi = 0, 0
+            if nr > nr0:
+                lo, hi = run_start[nr0], run_start[nr - 1] + run_len[nr - 1]
+            if ni > ni0:
+                if nr == nr0:
+                    lo, hi = icells[ni0], icells[ni - 1] + 1
+                else:
+                    lo, hi = min(lo, icells[ni0]), max(hi, icells[ni - 1] + 1)
+            row_lo[j + ny * k] = lo
+            row_hi[j + ny * k] = hi
         counts[k, 0] = nr - k * rcap
         counts[k, 1] = ni - k * nx * ny
         counts[k, 2] = nl - k * nx * ny
@@ -640,7 +654,7 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
         nw = plane_start[k]
         for c in range(plane_start[k], plane_start[k + 1]):
             f = flag[cell_x[c]]
-            if f == FLUID or f == INTERFACE:
+            if f == INTERFACE or (f == FLUID and other[c]):
                 wet[nw] = c
                 nw += 1
         counts[k, 4] = nw - plane_start[k]
