@@ -160,29 +160,19 @@ class Links:
         # spans of liquid (row_lo, row_hi) and the obstacles' whole, whose momentum exchange
         # (obstacle_forces_global) also reads the last step's copy, whose slots the cells
         # wetted since then would otherwise not have (a neighbour's halo values there).
-        nos = self.kind == kb.NO_SLIP
-        runs = []
-        for take in (nos & (self.bid < FIRST_OBSTACLE), nos & (self.bid >= FIRST_OBSTACLE)):
-            m = int(take.sum())
-            run_q, run_start, run_len = (np.empty(m, np.int64) for _ in range(3))
-            nr = kb.direction_runs(self.x, self.q, take, run_q, run_start, run_len)
-            runs.append((run_q[:nr], run_start[:nr], run_len[:nr]))
-        self.ns_q, self.ns_start, self.ns_len = (np.concatenate([runs[0][i], runs[1][i]]) for i in range(3))
-        self.ns_walls = len(runs[0][0])  # runs [0, ns_walls) are the walls'
+        runs = [np.empty(self.x.size, np.int64) for _ in range(3)]
+        nr, self.ns_walls = kb.no_slip_runs(self.x, self.q, self.kind, self.bid, FIRST_OBSTACLE, *runs)
+        self.ns_q, self.ns_start, self.ns_len = (a[:nr].copy() for a in runs)  # [0, ns_walls): the walls'
         self.ns_chunk = run_chunks(self.ns_len)
         # The free-slip links with a source cell as runs too (kernels.boundary.fill_slip_runs:
         # a copy per run from the source cells' or the cells' own slots, no per-link indices);
         # fill_links then visits only the cells with other links (cell_other), and, with a
         # free surface, the interface cells (whose free-slip links exchange mass).
-        g_q = self.g_code & 31
-        slip = (((self.g_code >> 5) & 7) == kb.FREE_SLIP) & (self.g_src >= 0)
-        m = int(slip.sum())
-        sl = [np.empty(m, np.int64) for _ in range(5)]
-        nr = kb.slip_runs(self.g_x, g_q, self.g_src, self.g_qs, slip, *sl)
+        sl = [np.empty(self.g_x.size, np.int64) for _ in range(5)]
+        self.cell_other = np.empty(self.g_cell_start.size - 1, np.uint8)
+        nr = kb.slip_runs(self.g_x, self.g_code, self.g_src, self.g_qs, self.g_cell_start, *sl, self.cell_other)
         self.sl_q, self.sl_qs, self.sl_start, self.sl_len, self.sl_soff = (a[:nr].copy() for a in sl)
         self.sl_chunk = run_chunks(self.sl_len)
-        self.cell_other = np.empty(self.g_cell_start.size - 1, np.uint8)
-        kb.cells_with_others(self.g_cell_start, slip, self.cell_other)
         # the link cells fill_links visits (a free surface sets them each step)
         self.cells = np.flatnonzero(self.cell_other).astype(np.int64)
         # the span [row_lo, row_hi) of the cells of each row along x (j + ny k) whose runs

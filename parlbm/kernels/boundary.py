@@ -320,53 +320,61 @@ def other_links(x, q, bid, kind, off, strides, face_axis, face_inward, mirror, f
 
 
 @numba.njit(cache=True)
-def direction_runs(x, q, take, run_q, run_start, run_len):
-    """The links with take[l] (in cell order, then direction: x ascending for each q) as runs
-    of consecutive cells per direction, direction by direction: run_q, run_start, run_len
-    (capacity: the links taken). Returns the number of runs."""
-    last = np.full(19, -2, np.int64)  # the last cell of each direction's open run
-    cnt = np.zeros(19, np.int64)  # runs of each direction
+def no_slip_runs(x, q, kind, bid, first_obstacle, run_q, run_start, run_len):
+    """The no-slip links (kind[l] == NO_SLIP; in cell order, then direction: x ascending for
+    each q) as runs of consecutive cells per direction: those of the walls (bid[l] <
+    first_obstacle) direction by direction, then those of the obstacles: run_q, run_start,
+    run_len (capacity: the links). Returns (runs, the walls' runs)."""
+    last = np.full(38, -2, np.int64)  # the last cell of each (class, direction)'s open run
+    cnt = np.zeros(38, np.int64)  # runs of each
     for l in range(x.size):
-        if take[l]:
-            d = q[l]
+        if kind[l] == NO_SLIP:
+            d = q[l] + (19 if bid[l] >= first_obstacle else 0)
             if x[l] != last[d] + 1:
                 cnt[d] += 1
             last[d] = x[l]
-    first = np.zeros(20, np.int64)
-    for d in range(19):
+    first = np.zeros(39, np.int64)
+    for d in range(38):
         first[d + 1] = first[d] + cnt[d]
-    pos = first[:19].copy() - 1
+    pos = first[:38].copy() - 1
     last[:] = -2
     for l in range(x.size):
-        if take[l]:
-            d = q[l]
+        if kind[l] == NO_SLIP:
+            d = q[l] + (19 if bid[l] >= first_obstacle else 0)
             if x[l] != last[d] + 1:
                 pos[d] += 1
-                run_q[pos[d]] = d
+                run_q[pos[d]] = q[l]
                 run_start[pos[d]] = x[l]
                 run_len[pos[d]] = 0
             run_len[pos[d]] += 1
             last[d] = x[l]
-    return first[19]
+    return first[38], first[19]
 
 
 @numba.njit(cache=True)
-def slip_runs(x, q, src, qs, take, run_q, run_qs, run_start, run_len, run_soff):
-    """direction_runs for free-slip links: the links with take[l] (in cell order, then
-    direction) as runs of consecutive cells per direction whose source cells src (at the
-    offset run_soff = src - x) and mirrored directions qs are the same along the run:
-    run_q, run_qs, run_start, run_len, run_soff (capacity: the links taken), direction by
-    direction. Returns the number of runs."""
+def slip_runs(x, code, src, qs, cell_start, run_q, run_qs, run_start, run_len, run_soff, cell_other):
+    """no_slip_runs for the free-slip links with a source cell (kind FREE_SLIP in code =
+    q + 32 kind + 256 bid, src >= 0) of the per-cell link groups (cell c: links
+    cell_start[c] <= l < cell_start[c + 1], in cell order, then direction): runs of
+    consecutive cells per direction whose source cells (at the offset run_soff = src - x)
+    and mirrored directions qs are the same along the run, into run_q, run_qs, run_start,
+    run_len, run_soff (capacity: the links), direction by direction. cell_other[c] = 1 where
+    cell c has other links, else 0. Returns the number of runs."""
     last = np.full(19, -2, np.int64)  # the last cell of each direction's open run
     lqs = np.full(19, -1, np.int64)
     lsoff = np.zeros(19, np.int64)
     cnt = np.zeros(19, np.int64)
-    for l in range(x.size):
-        if take[l]:
-            d = q[l]
+    for c in range(cell_start.shape[0] - 1):
+        o = 0
+        for l in range(cell_start[c], cell_start[c + 1]):
+            if ((code[l] >> 5) & 7) != FREE_SLIP or src[l] < 0:
+                o = 1
+                continue
+            d = code[l] & 31
             if x[l] != last[d] + 1 or qs[l] != lqs[d] or src[l] - x[l] != lsoff[d]:
                 cnt[d] += 1
             last[d], lqs[d], lsoff[d] = x[l], qs[l], src[l] - x[l]
+        cell_other[c] = o
     first = np.zeros(20, np.int64)
     for d in range(19):
         first[d + 1] = first[d] + cnt[d]
@@ -374,31 +382,19 @@ def slip_runs(x, q, src, qs, take, run_q, run_qs, run_start, run_len, run_soff):
     last[:] = -2
     lqs[:] = -1
     for l in range(x.size):
-        if take[l]:
-            d = q[l]
-            if x[l] != last[d] + 1 or qs[l] != lqs[d] or src[l] - x[l] != lsoff[d]:
-                pos[d] += 1
-                run_q[pos[d]] = d
-                run_qs[pos[d]] = qs[l]
-                run_start[pos[d]] = x[l]
-                run_soff[pos[d]] = src[l] - x[l]
-                run_len[pos[d]] = 0
-            run_len[pos[d]] += 1
-            last[d], lqs[d], lsoff[d] = x[l], qs[l], src[l] - x[l]
+        if ((code[l] >> 5) & 7) != FREE_SLIP or src[l] < 0:
+            continue
+        d = code[l] & 31
+        if x[l] != last[d] + 1 or qs[l] != lqs[d] or src[l] - x[l] != lsoff[d]:
+            pos[d] += 1
+            run_q[pos[d]] = d
+            run_qs[pos[d]] = qs[l]
+            run_start[pos[d]] = x[l]
+            run_soff[pos[d]] = src[l] - x[l]
+            run_len[pos[d]] = 0
+        run_len[pos[d]] += 1
+        last[d], lqs[d], lsoff[d] = x[l], qs[l], src[l] - x[l]
     return first[19]
-
-
-@numba.njit(cache=True)
-def cells_with_others(cell_start, take, out):
-    """out[c] = 1 where cell c has a link l (cell_start[c] <= l < cell_start[c + 1]) that
-    take[l] leaves out, else 0."""
-    for c in range(out.shape[0]):
-        o = 0
-        for l in range(cell_start[c], cell_start[c + 1]):
-            if not take[l]:
-                o = 1
-                break
-        out[c] = o
 
 
 @numba.njit(inline="always")
