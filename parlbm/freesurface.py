@@ -85,6 +85,12 @@ class FreeSurface:
         self.lone_buf = np.empty(G, dtype=np.int64)  # interface cells interface_exchange_collide takes
         self.joined_buf = np.empty(G, dtype=np.int64)  # those in the fluid runs (interface_exchange)
         self.ghosts_buf = np.empty(G, dtype=np.int64)  # ghost interface cells
+        # z planes with liquid at the last rebuild: the lists skip the dry planes whose
+        # neighbours are dry too (kf.runs_and_interface); not with particles, whose cells
+        # turn liquid where they leave (the coupling sets skip_dry False)
+        self.skip_dry = True
+        self.live = np.ones(nz, dtype=np.uint8)
+        self.todo = np.empty(nz, dtype=np.int64)
         self.conv_buf = np.empty(G, dtype=np.int64)  # interface cells marked to convert
         self.band_buf = np.empty(G, dtype=np.int64)
         self.band_mark = np.zeros(G, dtype=np.uint8)
@@ -141,7 +147,7 @@ class FreeSurface:
         nr, ni, nl, nj, ng, nf, nw = kf.runs_and_interface(
             self.shape_arr, self.flat["flag"], self.flag64, merge, self.run_start, self.run_len, self.icells_buf,
             self.lone_buf, self.joined_buf, self.ghosts_buf, links.cell_x, links.plane_start, links.wet_buf,
-            links.cell_other, links.row_lo, links.row_hi)
+            links.cell_other, links.row_lo, links.row_hi, self.skip_dry, self.live, self.todo)
         links.set_cells(links.wet_buf[:nw])
         fl.set_runs(self.run_start[:nr], self.run_len[:nr], nf)
         self.icells = self.icells_buf[:ni]

@@ -749,6 +749,7 @@ class CouplingPhase(Phase):
 
             fs = self.surface
             self.cp.attach_free_surface(fs.flat["mass"], fs.flat["phi"], RHO_GAS)
+            fs.skip_dry = False  # a particle's cells turn liquid where it leaves them, in any plane
         granular_phase.substeps = g.substeps(p.dt)
         s = g.store
         sh = g.shapes

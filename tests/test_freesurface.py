@@ -271,3 +271,38 @@ def test_kinetic_energy_is_the_liquids():
     u_si = U * run.units.dx / run.units.dt
     assert row["kinetic_energy"] / (0.5 * row["fluid_mass"] * u_si**2) == pytest.approx(1.0, abs=1e-12)
 
+
+
+def test_lists_skip_dry_planes_and_change_nothing():
+    """The lists skip the z planes with no liquid whose neighbours have none either
+    (FreeSurface.live): a block of liquid falls through dry planes onto a shallow pool;
+    each step the runs, interface cells, wetted wall cells and the rows' spans are the same
+    arrays as a scan of every plane would give, while a third or more of the planes are
+    skipped."""
+    d = tank(viscosity=0.3)
+    d["fluid"]["fill"] = [{"shape": "box", "min": [0, 0, 0], "max": [0.02, 0.004, 0.004]},
+                          {"shape": "box", "min": [0.006, 0, 0.022], "max": [0.014, 0.004, 0.03]}]
+    run = Run(scene_from_dict(d), MPI.COMM_SELF, None, progress=False)
+    fs, links = run.fs, run.fluid.links
+    z0 = None
+    for step in range(400):
+        run.run(1)  # the step's lists, skipping
+        live = fs.live[1:-1].copy()
+        assert 0 < live.sum() < 0.67 * live.size, live  # there is a dry part to skip
+        if z0 is None:
+            z0 = np.flatnonzero(live)[-1]
+        fl = run.fluid
+
+        def lists():
+            return [a.copy() for a in (fl.run_start, fl.run_len, fs.icells, fs.lone, fs.joined, fs.ghosts,
+                                       links.cells, links.row_lo, links.row_hi)]
+
+        got = lists()
+        fs.skip_dry = False
+        fs.rebuild()
+        fs.skip_dry = True
+        ref = lists()
+        for a, b in zip(got, ref):
+            assert np.array_equal(a, b), step
+        assert np.array_equal(fs.live[1:-1], live)
+    assert np.flatnonzero(live)[-1] < z0 - 3  # the block fell through planes that were dry

@@ -605,7 +605,7 @@ def _scan_row(flag, flag64, merge, row, nx, sx, sy, sz, run_start, run_len, icel
 
 @numba.njit(parallel=True, cache=True)
 def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, lone, joined, ghosts, cell_x,
-                       plane_start, wet, other, row_lo, row_hi):
+                       plane_start, wet, other, row_lo, row_hi, skip, live, todo):
     """Runs along x of the cells the generated kernels stream and collide, the list of
     INTERFACE cells (interior), in (k, j, i) order, and the INTERFACE cells of the ghost
     layer. `flag64` views the flags' first len // 8 * 8 bytes as uint64. Runs hold FLUID
@@ -620,12 +620,29 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
     as cell_x): Links.fill's fill_links visits only those. row_lo, row_hi [j + ny k] (interior
     rows): the span of flat cells from the row's first FLUID or INTERFACE cell to its last
     (0, 0 without): the cells whose wall runs Links.fill fills.
-    Threads scan z-planes into their own parts of the arrays, which are then compacted."""
+
+    live[k] (interior planes; in and out): whether plane k had FLUID or INTERFACE cells at
+    the last call. With `skip`, a plane whose neighbours k - 1, k + 1 and itself had none is
+    not scanned (nothing in it: new interface cells appear next to the last step's interface
+    cells, or next to the ghost layer's, which count for their planes; the ghost planes
+    count as live); live all 1 scans every plane. todo: scratch of nz.
+    Threads scan z-planes (those to scan, in turn) into their own parts of the arrays,
+    which are then compacted."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     sx, sy, sz = 1, nx, nx * ny
     rcap = ny * (nx // 2 + 1)  # runs of one plane at most
     counts = np.zeros((nz, 6), dtype=np.int64)
-    for k in numba.prange(1, nz - 1):
+    ntodo = 0
+    for k in range(1, nz - 1):
+        if not skip or k == 1 or k == nz - 2 or live[k - 1] or live[k] or live[k + 1]:
+            todo[ntodo] = k
+            ntodo += 1
+        else:  # dry: its rows' spans empty, its counts 0
+            for j in range(1, ny - 1):
+                row_lo[j + ny * k] = 0
+                row_hi[j + ny * k] = 0
+    for t in numba.prange(ntodo):
+        k = todo[t]
         nr = k * rcap
         ni = k * nx * ny
         nl = ni
@@ -682,6 +699,8 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
         nl += counts[k, 2]
         nj += counts[k, 5]
         nf += counts[k, 3]
+    for k in range(1, nz - 1):
+        live[k] = 1 if (counts[k, 0] > 0 or counts[k, 1] > 0) else 0
     ng = 0
     for k in range(nz):
         for j in range(ny):
@@ -691,4 +710,6 @@ def runs_and_interface(shape, flag, flag64, merge, run_start, run_len, icells, l
             else:
                 ng = _ghost_interfaces(flag, flag64, row, row + 1, ghosts, ng)
                 ng = _ghost_interfaces(flag, flag64, row + nx - 1, row + nx, ghosts, ng)
+    for t in range(ng):  # a neighbour's interface cell can convert my cells of its plane and the next
+        live[ghosts[t] // sz] = 1
     return nr, ni, nl, nj, ng, nf, nw
