@@ -173,6 +173,12 @@ def time_case(case: str, n: int, precision: str, steps: int, comm=None) -> dict:
 BALANCE = "{ every = 100, threshold = 1.15 }"  # the balanced case's parallel.balance (the default threshold)
 
 
+def balance_setting() -> str:
+    """The balanced case's parallel.balance: BALANCE, or `parlbm bench --balance TABLE`
+    (passed to the workers as PARLBM_BENCH_BALANCE)."""
+    return os.environ.get("PARLBM_BENCH_BALANCE") or BALANCE
+
+
 def time_balance(case: str, n: int, comm) -> dict:
     """The dam break of case `dambreak` (jobs/scenes/dam_break.toml at dx = 0.5 m / (4 n), 8
     cells thick: 512 x 8 x 164 cells at n = 128), the whole run after its first step, in
@@ -186,7 +192,8 @@ def time_balance(case: str, n: int, comm) -> dict:
     from parlbm.simulation import Schedule
 
     on = case == "balance_on"
-    run = Run(_dambreak_scene(n, "float64", [f"parallel.balance={BALANCE}"] if on else []), comm, None,
+    balance = balance_setting()
+    run = Run(_dambreak_scene(n, "float64", [f"parallel.balance={balance}"] if on else []), comm, None,
               progress=False)
     bal = None
     if on and comm.Get_size() > 1:
@@ -215,7 +222,7 @@ def time_balance(case: str, n: int, comm) -> dict:
         excluded = len(bal.history) * run.EXCLUDED_AFTER_RESPLIT
         other = (el - bal.seconds - bal.first_step_seconds) / max(run.sim.step - 1 - excluded, 1)
         excess = bal.first_step_seconds - excluded * other
-        res.update({"balance": BALANCE, "rebalance_count": len(bal.history), "resplit_seconds": bal.seconds,
+        res.update({"balance": balance, "rebalance_count": len(bal.history), "resplit_seconds": bal.seconds,
                     "first_step_seconds": bal.first_step_seconds, "first_step_excess_seconds": excess,
                     "resplit_overhead": (bal.seconds + max(excess, 0.0)) / el, "balancer_mean_imbalance": bal.mean_imbalance(),
                     "final_cuts": [list(c) for c in run.grid.cuts]})

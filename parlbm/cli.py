@@ -157,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=40)
     b.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
     b.add_argument("--only", default=None, help="comma list of cases to run")
+    b.add_argument("--balance", default=None, metavar="TABLE",
+                   help='lbm: parallel.balance of the case balance_on (default "{ every = 100, threshold = 1.15 }")')
     b.add_argument("--dir", default="runs/bench-io", help="io: folder for the snapshot files (local disk)")
     b.add_argument("--json", default=None,
                    help="where to write the JSON result (bench-results/bench.json, io: bench-results/io.json)")
@@ -228,6 +230,8 @@ def _dispatch(argv) -> int:
 
         args.size = args.size or 128
         args.json = args.json or "bench-results/bench.json"
+        if args.balance:  # the workers read it (bench.balance_setting)
+            os.environ["PARLBM_BENCH_BALANCE"] = args.balance
         return main_bench(args)
     raise AssertionError(args.command)
 

@@ -60,3 +60,14 @@ def test_bench_dem_output_is_sane(tmp_path):
         assert set(shares) >= {"neighbour", "forces", "integration", "communication"}
         assert all(0 <= v <= 1 for v in shares.values()) and abs(sum(shares.values()) - 1) < 0.05
     assert [r["ranks"] for r in d["results"]] == [1, 2]
+
+
+def test_bench_balance_setting(monkeypatch):
+    """`parlbm bench --balance TABLE` reaches the balanced case's workers through the
+    environment; without it the case runs at the default threshold."""
+    from parlbm import bench
+
+    monkeypatch.delenv("PARLBM_BENCH_BALANCE", raising=False)
+    assert bench.balance_setting() == bench.BALANCE == "{ every = 100, threshold = 1.15 }"
+    monkeypatch.setenv("PARLBM_BENCH_BALANCE", "{ every = 50, threshold = 1.05 }")
+    assert bench.balance_setting() == "{ every = 50, threshold = 1.05 }"
