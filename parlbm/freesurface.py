@@ -13,12 +13,13 @@ import numpy as np
 
 from mpi4py import MPI
 
-from decomposition.halo import HaloExchange, SelectedHalo
+from decomposition.halo import OFFSETS, HaloExchange, _INDEX, _flat_cells, _region, selected_components, \
+    wait_yielding
 from parlbm import boundaries
 from parlbm.flags import FLUID, GAS, INTERFACE, TO_FLUID, TO_GAS
 from parlbm.kernels import freesurface as kf
 from parlbm.kernels.codegen import cell_strides
-from parlbm.lattice import Q
+from parlbm.lattice import C, Q
 
 RHO_GAS = 1.0  # gas pressure in lattice density (surface tension neglected)
 EPS = 1e-3  # conversion thresholds m > (1 + EPS) rho and m < -EPS rho (Thuerey 2007)
@@ -60,22 +61,16 @@ class FreeSurface:
         self.h_tau = (HaloExchange(sub, fl.tau_field.reshape(shape, order="F"), tag_offset=700)
                       if fl.rheology is not None else None)
         G = fl.G
-        # Moments of the outer interior layer, for new interface cells next to the ghost layer:
-        # mom[c * GS + x], at F's copy stride GS (the kernels index both with it)
-        self.mom = np.empty(4 * fl.GS)  # read only where written (shell_moments, the selected halo)
-        # the moments of the liquid cells only (shell_moments computes no others; mark turns
-        # interface cells into TO_FLUID / TO_GAS, so the sender's and the receiver's selection
-        # agree whether the marks travelled first or not)
-        self.h_mom = SelectedHalo(sub, self.mom, fl.GS, self.flat["flag"], _table(FLUID, INTERFACE, TO_FLUID, TO_GAS),
-                                  ncomp=4, tag_offset=600)
+        # Moments of the cells of the outer interior layer that a neighbour's new interface
+        # cells read as ghosts (init_new_interface): mom[c * GS + x], at F's copy stride GS
+        # (the kernels index both with it); sent after the closures, for the few cells next
+        # to a neighbour's new interface cells (SourceMoments)
+        self.mom = np.empty(4 * fl.GS)  # read only where written (the exchange)
+        self.x_mom = SourceMoments(sub, self.mom, fl.GS, self.flat["flag"])
         # the population halo of the step leaves out the gas cells (their slots are written
         # by the interface cells' reconstruction before any cell pulls from them); it finishes
         # after the flags of the conversions (phases.TimeStep joins the two)
         fl.select_halo(self.flat["flag"], 1 - _table(GAS))
-        # Sides whose ghost layer is exchanged: there the outer layer's moments are needed.
-        self.mom_sides = np.array([sub.grid.neighbour(tuple((1 if h else -1) if b == a else 0 for b in range(3)))
-                                   != MPI.PROC_NULL for a in range(3) for h in (0, 1)])
-        self.needs_mom = bool(self.mom_sides.any())
         nx, ny, nz = shape
         # outputs of the kernels, read only up to the counts they return: not zeroed (a
         # re-split builds these again, and zeroing them cost more than the rest of the build)
@@ -179,13 +174,9 @@ class FreeSurface:
                                       rh is not None and rh.collision == "trt", clipped)
 
     def mark(self):
-        """After the parity swap: the moments of the outer interior layer (for new interface
-        cells beside a ghost layer) and the interface cells that fill or empty. Local; then
-        the flags (and those moments) travel (mark_exchanges)."""
-        fl, f = self.fl, self.flat
-        if self.needs_mom:
-            kf.shell_moments(fl.F, fl.parity * Q * fl.GS, fl.GS, self.shape_arr, self.mom_sides, f["flag"],
-                             self.mom)
+        """After the parity swap: the interface cells that fill or empty. Local; then the
+        flags travel."""
+        f = self.flat
         self.nconv = kf.mark(self.rho_in, self.shape_arr, self.icells, f["flag"], f["mass"], f["phi"], EPS, LONELY,
                              self.mark_new, self.conv_buf)
 
@@ -199,8 +190,12 @@ class FreeSurface:
         kf.close_layer(self.shape_arr, self.band, f["flag"], f["tmp"], True)
 
     def close_after_emptying(self):
-        """Fluid neighbours of emptied cells become interface. Local; then the flags travel."""
+        """Fluid neighbours of emptied cells become interface; the moments of the cells next
+        to a neighbour's new interface cells. Local; then the flags and those moments
+        travel."""
         kf.close_layer(self.shape_arr, self.band, self.flat["flag"], self.flat["tmp"], False)
+        fl = self.fl
+        self.x_mom.pack(fl.F, fl.parity * Q * fl.GS)
 
     def excess_shares(self):
         """Populations of new interface cells, and the excess mass shares of converted cells.
@@ -225,3 +220,77 @@ class FreeSurface:
     def fill(self):
         """Liquid fraction of the interior cells: fluid 1, interface m/rho, gas and solid 0."""
         return self.phi[1:-1, 1:-1, 1:-1].copy()
+
+
+class SourceMoments:
+    """Ghost exchange of the moments (rho, j) that init_new_interface reads from ghost cells:
+    a new interface cell beside a rank's face takes the mean of its liquid neighbours,
+    ghosts included. Only the cells of each side's outer interior layer that are sources
+    with a new interface cell (NEW_IF) across that side are sent (kernels.freesurface.
+    pack_source_moments), with their place in the side's layer; the receiver writes those
+    ghosts only (the other ghosts' entries are never read). Sent after the closures, whose
+    flags (NEW_IF among them) have come in: a few cells a step, or none, instead of a face
+    of moments. `pack(F, base)` computes them (work of the step; periodic images within the
+    block are written then), start() / finish() exchange them. Collective."""
+
+    CHECKPOINT_COVERAGE = {"_requests": "scratch of one exchange", "_counts": "scratch of one exchange"}
+
+    def __init__(self, sub, mom, stride, flag):
+        grid, gshape = sub.grid, sub.ghosted_shape
+        self.comm, self.mom, self.stride, self.flag = grid.comm, mom, int(stride), flag
+        strides = np.array(cell_strides(gshape), dtype=np.int64)
+        shape, me = sub.shape, grid.rank
+        self._send, self._recv, self._local = [], [], []
+        for d in OFFSETS:
+            qs = selected_components(C, d)
+            dest, source = grid.neighbour(d), grid.neighbour(tuple(-s for s in d))
+            if len(qs) == 0:
+                continue
+            offs = (np.asarray(C)[qs] @ strides).astype(np.int64)  # the neighbours across side d
+            md = tuple(-s for s in d)
+            cells = _flat_cells(gshape, _region(shape, d, False))
+            if dest == me:
+                self._local.append((cells, offs, _flat_cells(gshape, _region(shape, md, True))))
+                continue
+            tag = 600 + _INDEX[md]
+            if dest != MPI.PROC_NULL:
+                self._send.append((dest, tag, cells, offs, np.empty(5 * len(cells))))
+            if source != MPI.PROC_NULL:
+                self._recv.append((source, tag, _flat_cells(gshape, _region(shape, md, True)),
+                                   np.empty(5 * len(cells))))
+        self._counts = [0] * len(self._send)
+        self._requests = None
+
+    @property
+    def active(self):
+        return bool(self._send or self._recv or self._local)
+
+    def pack(self, F, base):
+        """The moments to send (copy `base` of F), and those of the periodic images within
+        the block. Local."""
+        G = self.stride
+        for i, (_, _, cells, offs, buf) in enumerate(self._send):
+            self._counts[i] = kf.pack_source_moments(F, base, G, cells, offs, self.flag, buf)
+        for cells, offs, images in self._local:
+            kf.copy_source_moments(F, base, G, cells, offs, self.flag, images, self.mom)
+
+    def start(self):
+        if self._requests is not None:
+            raise RuntimeError("SourceMoments.start() called twice without finish()")
+        reqs = [self.comm.Irecv(buf, source=src, tag=tag) for src, tag, _, buf in self._recv]
+        reqs += [self.comm.Isend(buf[:n], dest=dst, tag=tag)
+                 for (dst, tag, _, _, buf), n in zip(self._send, self._counts)]
+        self._requests = reqs
+
+    def finish(self):
+        if self._requests is None:
+            raise RuntimeError("SourceMoments.finish() called without start()")
+        reqs, self._requests = self._requests, None
+        if not reqs:
+            return
+        statuses = [MPI.Status() for _ in reqs]
+        wait_yielding(reqs, statuses=statuses)
+        for (src, tag, ghosts, buf), st in zip(self._recv, statuses):
+            n = st.Get_count(MPI.BYTE) // buf.itemsize
+            if not kf.unpack_source_moments(buf, n, ghosts, self.stride, self.mom):
+                raise RuntimeError(f"SourceMoments: a cell index out of range came from rank {src} (tag {tag})")

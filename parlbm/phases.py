@@ -569,9 +569,9 @@ class FreeSurfacePhase(Phase):
         post.append(Piece("free surface: interface stream-collide", fs.collide_interface))
         return {"pre-collide": [Piece("free surface: interface exchange", fs.exchange_interface)],
                 "post-collide": post,
-                "surface": [Piece(conv, fs.mark, ((fs.h_mom,) if fs.needs_mom else ()) + (fs.h_flag,)),
+                "surface": [Piece(conv, fs.mark, (fs.h_flag,)),
                             Piece(conv, fs.close_after_filling, (fs.h_flag,)),
-                            Piece(conv, fs.close_after_emptying, (fs.h_flag,)),
+                            Piece(conv, fs.close_after_emptying, (fs.h_flag,) + ((fs.x_mom,) if fs.x_mom.active else ())),
                             Piece(conv, fs.excess_shares, (fs.h_share,)),
                             Piece(conv, fs.gather_shares),
                             Piece("free surface: flag, mass, fill halo exchange", None,

@@ -332,42 +332,69 @@ def _is_receiver(f):
 
 
 @numba.njit(inline="always")
-def _moments_line(F, base, G, x0, stride, n, flag, mom):
-    """cell_moments of the liquid cells (FLUID, INTERFACE) among the n cells x0 + c * stride
-    into mom[c * G + x]; the others' entries are left as they are."""
-    for c in range(n):
-        x = x0 + c * stride
-        f = flag[x]
-        if f != FLUID and f != INTERFACE:
-            continue
-        r, jx, jy, jz = cell_moments(F, base, G, x)
-        mom[x] = r
-        mom[G + x] = jx
-        mom[2 * G + x] = jy
-        mom[3 * G + x] = jz
+def _feeds_new_interface(flag, x, offs):
+    """Whether cell x is a source (init_new_interface) with a NEW_IF cell at x + offs[i]."""
+    if not _is_source(flag[x]):
+        return False
+    for i in range(offs.shape[0]):
+        if flag[x + offs[i]] == NEW_IF:
+            return True
+    return False
 
 
-@numba.njit(parallel=True, cache=True)
-def shell_moments(F, base, G, shape, sides, flag, mom):
-    """(rho, jx, jy, jz) of the liquid cells (FLUID, INTERFACE) of the outer interior layer on
-    the block sides whose ghosts are exchanged (sides[2 a + h]: axis a, low h = 0 / high
-    h = 1) into mom[c * G + x], for the ghost exchange that init_new_interface reads. Call it
-    before mark: init_new_interface reads a ghost's moments only where that cell is a source
-    (FLUID, INTERFACE, TO_FLUID, IF_FROM_FLUID), which only a cell that was FLUID or
-    INTERFACE here can be by then (gas cells become NEW_IF at most), so the entries of gas
-    and solid cells are not computed (a gas-covered cut costs a flag scan). Reads F copy
-    `base`, flag."""
-    nx, ny, nz = shape[0], shape[1], shape[2]
-    for k in numba.prange(1, nz - 1):
-        for h in range(2):
-            if sides[h]:  # x side: a line along y
-                _moments_line(F, base, G, (1 if h == 0 else nx - 2) + nx * (1 + ny * k), nx, ny - 2, flag, mom)
-            if sides[2 + h]:  # y side: a line along x
-                _moments_line(F, base, G, 1 + nx * ((1 if h == 0 else ny - 2) + ny * k), 1, nx - 2, flag, mom)
-    for t in numba.prange(2 * (ny - 2)):  # z sides: whole planes, line by line
-        h, j = t // (ny - 2), 1 + t % (ny - 2)
-        if sides[4 + h]:
-            _moments_line(F, base, G, 1 + nx * (j + ny * (1 if h == 0 else nz - 2)), 1, nx - 2, flag, mom)
+@numba.njit(cache=True)
+def pack_source_moments(F, base, G, cells, offs, flag, buf):
+    """For the ghost exchange of the moments init_new_interface reads: the cells x =
+    cells[t] of a side's outer interior layer that are sources with a NEW_IF neighbour
+    across that side (x + offs[i]: the neighbour rank's new interface cells, whose flags came
+    in the last exchange), as (t, rho, jx, jy, jz) into buf, five values each. Every ghost
+    moment a neighbour's init_new_interface reads is one of these (its NEW_IF cells are the
+    ghosts at x + offs of this block); most steps there are none. Reads F copy `base`, flag.
+    Returns the values written."""
+    n = 0
+    for t in range(cells.shape[0]):
+        x = cells[t]
+        if _feeds_new_interface(flag, x, offs):
+            r, jx, jy, jz = cell_moments(F, base, G, x)
+            buf[n] = t
+            buf[n + 1] = r
+            buf[n + 2] = jx
+            buf[n + 3] = jy
+            buf[n + 4] = jz
+            n += 5
+    return n
+
+
+@numba.njit(cache=True)
+def copy_source_moments(F, base, G, cells, offs, flag, images, mom):
+    """pack_source_moments for a periodic image within the block: the moments of cells[t]
+    into mom[c * G + images[t]] (its ghost image) directly."""
+    for t in range(cells.shape[0]):
+        x = cells[t]
+        if _feeds_new_interface(flag, x, offs):
+            r, jx, jy, jz = cell_moments(F, base, G, x)
+            y = images[t]
+            mom[y] = r
+            mom[G + y] = jx
+            mom[2 * G + y] = jy
+            mom[3 * G + y] = jz
+
+
+@numba.njit(cache=True)
+def unpack_source_moments(buf, n, ghosts, G, mom):
+    """The receiving side of pack_source_moments: entry (t, rho, jx, jy, jz) into mom[c * G +
+    ghosts[t]] (ghosts: the side's ghost cells, in the order of the sender's cells).
+    Returns False if an index is out of range."""
+    for i in range(0, n, 5):
+        t = np.int64(buf[i])
+        if t < 0 or t >= ghosts.shape[0]:
+            return False
+        y = ghosts[t]
+        mom[y] = buf[i + 1]
+        mom[G + y] = buf[i + 2]
+        mom[2 * G + y] = buf[i + 3]
+        mom[3 * G + y] = buf[i + 4]
+    return True
 
 
 @numba.njit(inline="always")
@@ -382,7 +409,7 @@ def _is_ghost(y, nx, ny, nz):
 def init_new_interface(F, base, G, shape, band, flag, mom):
     """Populations of NEW_IF band cells = f_eq(mean rho, mean u) of their neighbours that
     hold liquid (fluid, interface, filling). Reads F copy `base` of interior cells and, for
-    ghost cells, their moments in mom (see shell_moments; exchanged), flag.
+    ghost cells, their moments in mom (pack_source_moments; exchanged), flag.
     Writes F copy `base` of the NEW_IF cells."""
     nx, ny, nz = shape[0], shape[1], shape[2]
     sx, sy, sz = 1, nx, nx * ny

@@ -85,3 +85,34 @@ def test_dem_on_uneven_blocks():
     assert np.array_equal(ids[o], np.arange(len(ids)))
     assert np.array_equal(np.concatenate([p[1] for p in parts])[o], ref[0])
     assert np.array_equal(np.concatenate([p[2] for p in parts])[o], ref[1])
+
+
+def test_new_interface_cells_beside_z_cuts(monkeypatch):
+    """The bench's dam break (192 x 8 x 61 cells) on z slabs, as the load balancer cuts it:
+    the column falls through the cuts and the surge runs up the far wall, so new interface
+    cells appear beside a cut and take the mean of their liquid neighbours, ghosts included
+    (the moments of freesurface.SourceMoments, sent for those cells only). The same bits as
+    on one rank, and the exchange carried moments."""
+    import parlbm.freesurface as fsmod
+    from parlbm.bench import _dambreak_scene
+
+    sent = [0]
+    pack = fsmod.SourceMoments.pack
+
+    def counted(self, F, base):
+        pack(self, F, base)
+        sent[0] += sum(self._counts) // 5
+
+    steps = 400
+    ref = Run(_dambreak_scene(48, "float64"), MPI.COMM_SELF, None, progress=False)
+    ref.run(steps)
+    g = ref.grid.global_shape
+    monkeypatch.setattr(fsmod.SourceMoments, "pack", counted)
+    sc = _dambreak_scene(48, "float64", [f"parallel.grid=[1, 1, {WORLD.size}]"])
+    run = Run(sc, WORLD, None, progress=False, cuts=((0, g[0]), (0, g[1]), uneven(g[2], WORLD.size)))
+    run.run(steps)
+    want, got = ref.fields(), run.fields()
+    for name in ("fill", "flag", "velocity", "density"):
+        assert np.array_equal(gathered(run, got[name]), want[name]), name
+    assert ref.diagnostics()["fluid_mass"] == run.diagnostics()["fluid_mass"]
+    assert WORLD.allreduce(sent[0]) > 20  # new interface cells took ghosts' moments
