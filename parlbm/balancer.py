@@ -165,7 +165,7 @@ class Balancer:
         self._pending_cold = False
         self._previous = None  # (seconds per rank, steps) of the last interval on the current cuts
         self._planes_cache = (None, None)  # ((step, axis), this block's plane counts)
-        self._trend = {}  # axis -> (step, plane counts) at the last check (look-ahead of the cuts)
+        self._trend = {}  # axis -> [(step, plane counts)] of the last checks (look-ahead of the cuts)
         self._mark()
 
     def attach(self):
@@ -232,15 +232,22 @@ class Balancer:
         return self.model.costs(self.plane_counts(axis))
 
     def ahead(self, axis, step, counts, steps_ahead):
-        """The plane counts `steps_ahead` steps on, extrapolated from those of the last check
-        (linearly, at least 0): the flow moves the load on, so cuts made for the middle of the
-        next interval stay balanced about twice as long as cuts for now. `counts` are kept for
-        the next check. Local (the counts are the whole domain's)."""
-        last = self._trend.get(axis)
-        self._trend[axis] = (step, counts)
-        if last is None or last[0] >= step or steps_ahead <= 0:
+        """The plane counts `steps_ahead` steps on, extrapolated linearly (at least 0) along
+        their trend over as many steps back: from the counts of the newest check at least
+        that long ago (the oldest kept, HORIZON checks, if none is). The flow moves the load
+        on, so cuts made for the middle of the next interval stay balanced about twice as
+        long as cuts for now; a trend over a span as long as the look-ahead does not carry
+        one interval's swing (a surge hitting a wall) that far. `counts` are kept for the
+        next checks. Local (the counts are the whole domain's)."""
+        history = self._trend.setdefault(axis, [])
+        then = [h for h in history if h[0] < step]
+        history.append((step, counts))
+        del history[:-(HORIZON + 1)]
+        if not then or steps_ahead <= 0:
             return counts
-        rate = (counts - last[1]) / float(step - last[0])
+        old = [h for h in then if h[0] <= step - steps_ahead]
+        s0, c0 = old[-1] if old else then[0]
+        rate = (counts - c0) / float(step - s0)
         return np.maximum(counts + rate * steps_ahead, 0.0)
 
     def _widths(self, cuts):

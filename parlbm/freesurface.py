@@ -13,10 +13,10 @@ import numpy as np
 
 from mpi4py import MPI
 
-from decomposition.halo import OFFSETS, HaloExchange, _INDEX, _flat_cells, _region, selected_components, \
-    wait_yielding
+from decomposition.halo import (OFFSETS, HaloExchange, SelectedHalo, _INDEX, _flat_cells, _region,
+                                selected_components, wait_yielding)
 from parlbm import boundaries
-from parlbm.flags import FLUID, GAS, INTERFACE, TO_FLUID, TO_GAS
+from parlbm.flags import FLUID, GAS, INTERFACE, REVERTED, TO_FLUID, TO_GAS
 from parlbm.kernels import freesurface as kf
 from parlbm.kernels.codegen import cell_strides
 from parlbm.lattice import C, Q
@@ -54,7 +54,13 @@ class FreeSurface:
         self.h_flag = HaloExchange(sub, fl.flag, tag_offset=100)
         self.h_mass = HaloExchange(sub, self.mass, tag_offset=200)
         self.h_phi = HaloExchange(sub, self.phi, tag_offset=300)
-        self.h_share = HaloExchange(sub, self.share, tag_offset=400)
+        # the shares are read at the ghosts that convert (gather_and_finalise): only those
+        # travel (a cell that reverts after the flags' exchange sends its share of 0)
+        self.h_share = SelectedHalo(sub, self.flat["share"], 1, self.flat["flag"], _table(TO_FLUID, TO_GAS, REVERTED),
+                                    ncomp=1, tag_offset=400)
+        # after the conversions the mass and fill of the interface ghosts (the others follow
+        # from their flags, which travel first)
+        self.x_fill = InterfaceFill(sub, self.flat["flag"], self.flat["mass"], self.flat["phi"])
         self.h_full = [HaloExchange(sub, fl.copy(p), tag_offset=500) for p in (0, 1)]  # after a restart
         # With a rheology an interface cell takes the mean tau of its fluid neighbours, ghosts
         # included: their tau of this step comes from the neighbour (or the periodic image).
@@ -294,3 +300,61 @@ class SourceMoments:
             n = st.Get_count(MPI.BYTE) // buf.itemsize
             if not kf.unpack_source_moments(buf, n, ghosts, self.stride, self.mom):
                 raise RuntimeError(f"SourceMoments: a cell index out of range came from rank {src} (tag {tag})")
+
+
+class InterfaceFill:
+    """Ghost exchange of the mass and fill after the conversions: of each side's layer only
+    the interface cells' (kernels.freesurface.pack_interface_fill); the receiver sets the
+    other ghosts' fill from their flags (fluid 1, others 0), which must have come in first
+    (the flags' exchange is finished before this one). The message's size is checked against
+    the receiver's interface ghosts. Periodic images within the block are copied whole in
+    start(). Collective."""
+
+    CHECKPOINT_COVERAGE = {"_requests": "scratch of one exchange"}
+
+    def __init__(self, sub, flag, mass, phi):
+        grid, gshape = sub.grid, sub.ghosted_shape
+        self.comm, self.flag, self.mass, self.phi = grid.comm, flag, mass, phi
+        shape, me = sub.shape, grid.rank
+        self._send, self._recv, self._local = [], [], []
+        for d in OFFSETS:
+            dest, source = grid.neighbour(d), grid.neighbour(tuple(-s for s in d))
+            md = tuple(-s for s in d)
+            cells = _flat_cells(gshape, _region(shape, d, False))
+            if dest == me:
+                self._local.append((cells, _flat_cells(gshape, _region(shape, md, True))))
+                continue
+            tag = 1300 + _INDEX[md]
+            if dest != MPI.PROC_NULL:
+                self._send.append((dest, tag, cells, np.empty(2 * len(cells))))
+            if source != MPI.PROC_NULL:
+                self._recv.append((source, tag, _flat_cells(gshape, _region(shape, md, True)),
+                                   np.empty(2 * len(cells))))
+        self._requests = None
+
+    def start(self):
+        if self._requests is not None:
+            raise RuntimeError("InterfaceFill.start() called twice without finish()")
+        reqs = [self.comm.Irecv(buf, source=src, tag=tag) for src, tag, _, buf in self._recv]
+        for dst, tag, cells, buf in self._send:
+            n = kf.pack_interface_fill(cells, self.flag, self.mass, self.phi, buf)
+            reqs.append(self.comm.Isend(buf[:n], dest=dst, tag=tag))
+        for src, dst in self._local:
+            self.mass[dst] = self.mass[src]
+            self.phi[dst] = self.phi[src]
+        self._requests = reqs
+
+    def finish(self):
+        if self._requests is None:
+            raise RuntimeError("InterfaceFill.finish() called without start()")
+        reqs, self._requests = self._requests, None
+        if not reqs:
+            return
+        statuses = [MPI.Status() for _ in reqs]
+        wait_yielding(reqs, statuses=statuses)
+        for (src, tag, ghosts, buf), st in zip(self._recv, statuses):
+            got = st.Get_count(MPI.BYTE) // buf.itemsize
+            n = kf.unpack_interface_fill(ghosts, self.flag, self.mass, self.phi, buf)
+            if n != got:
+                raise RuntimeError(f"InterfaceFill: {got} values came from rank {src} (tag {tag}), its "
+                                   f"{n // 2} interface ghosts here expected {n}: the flags differ")

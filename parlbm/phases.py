@@ -575,7 +575,7 @@ class FreeSurfacePhase(Phase):
                             Piece(conv, fs.excess_shares, (fs.h_share,)),
                             Piece(conv, fs.gather_shares),
                             Piece("free surface: flag, mass, fill halo exchange", None,
-                                  (fs.h_flag, fs.h_mass, fs.h_phi))],
+                                  (fs.h_flag, fs.x_fill))],
                 # after the population halo, which starts with the flags' (one wait, not two):
                 # the lists read the flags only; the wall links' fill reads the wetted cells
                 "lists": [Piece("free surface: runs and interface lists", fs.rebuild)]}

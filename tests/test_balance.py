@@ -135,9 +135,10 @@ def test_new_cuts_keep_blocks_within_the_capacity():
 
 
 def test_cuts_look_ahead_along_the_trend_of_the_plane_counts():
-    """Balancer.ahead: the plane counts extrapolated linearly from the last check's (per step,
-    at least 0); the first check, a zero look-ahead or a check at the same step gives the
-    counts as they are; every call keeps its counts for the next."""
+    """Balancer.ahead: the plane counts extrapolated linearly (at least 0) along their trend
+    since the newest check at least the look-ahead ago (else the oldest kept); the first
+    check, a zero look-ahead or a check at the same step gives the counts as they are; every
+    call keeps its counts for the next."""
     from parlbm.balancer import Balancer
 
     b = Balancer.__new__(Balancer)
@@ -147,6 +148,13 @@ def test_cuts_look_ahead_along_the_trend_of_the_plane_counts():
     c1 = np.array([[6.0, 1.0], [5.0, 2.0]])  # 100 steps on: -4, +1 and +1, 0 per plane
     got = b.ahead(2, 200, c1, 50)
     assert np.allclose(got, [[4.0, 1.5], [5.5, 2.0]])
-    far = b.ahead(2, 300, c0, 1000)  # back to c0: +4, -1 and -1, 0 per 100 steps
-    assert np.allclose(far, [[50.0, 0.0], [0.0, 2.0]])  # clipped at 0
-    assert np.array_equal(b.ahead(2, 300, c1, 100), c1) and np.array_equal(b.ahead(2, 400, c1, 0), c1)
+    c2 = np.array([[10.0, 1.0], [4.0, 6.0]])  # back, over 200 steps: 0, +1 and 0, +4
+    far = b.ahead(2, 300, c2, 1000)  # no check 1000 steps ago: the trend since the oldest (100)
+    assert np.allclose(far, [[10.0, 6.0], [4.0, 26.0]])
+    near = b.ahead(2, 400, c0, 100)  # from the check at 300: -0, -1 and 0, -4 per 100 steps
+    assert np.allclose(near, [[10.0, 0.0], [4.0, 0.0]])  # clipped at 0
+    mid = b.ahead(2, 500, c1, 250)  # from the newest check at least 250 steps ago: 200 (c1)
+    assert np.allclose(mid, c1)
+    assert np.array_equal(b.ahead(2, 600, c1, 0), c1)
+    b._trend = {}
+    assert np.array_equal(b.ahead(2, 700, c2, 100), c2)  # nothing to extrapolate from

@@ -397,6 +397,44 @@ def unpack_source_moments(buf, n, ghosts, G, mom):
     return True
 
 
+@numba.njit(cache=True)
+def pack_interface_fill(cells, flag, mass, phi, buf):
+    """(mass, phi) of the INTERFACE cells among `cells` (a side's outer interior layer) into
+    buf, two values each: after the conversions the ghosts of the other cells follow from
+    their flags (unpack_interface_fill). Returns the values written."""
+    n = 0
+    for t in range(cells.shape[0]):
+        x = cells[t]
+        if flag[x] == INTERFACE:
+            buf[n] = mass[x]
+            buf[n + 1] = phi[x]
+            n += 2
+    return n
+
+
+@numba.njit(cache=True)
+def unpack_interface_fill(ghosts, flag, mass, phi, buf):
+    """The receiving side of pack_interface_fill, by the ghosts' flags (which came first):
+    an INTERFACE ghost takes its (mass, phi), a FLUID one phi 1, a GAS one mass and phi 0,
+    the others (solid, particle) phi 0: what the conversions leave in those cells (a fluid
+    cell's mass is not read: its density is its populations'). Returns the values read."""
+    n = 0
+    for t in range(ghosts.shape[0]):
+        y = ghosts[t]
+        f = flag[y]
+        if f == INTERFACE:
+            mass[y] = buf[n]
+            phi[y] = buf[n + 1]
+            n += 2
+        elif f == FLUID:
+            phi[y] = 1.0
+        else:
+            phi[y] = 0.0
+            if f == GAS:
+                mass[y] = 0.0
+    return n
+
+
 @numba.njit(inline="always")
 def _is_ghost(y, nx, ny, nz):
     k = y // (nx * ny)
