@@ -36,6 +36,10 @@ A re-split is done only when it pays: the predicted seconds saved over the next 
 most HORIZON of them, at most as many as the last re-split's cuts lasted, and not past the
 run's end) must exceed its cost, the last re-split's seconds plus, for block widths the run
 has not had, the compile of their kernels (the last one measured; COMPILE_SECONDS before).
+And the re-splits with their first steps stay within RESPLIT_BUDGET of the run's wall time
+(the time so far plus the steps left at the pace so far): a minute in which the VM takes a
+rank's core for a while makes the measured imbalance swing, and re-splits chasing it would
+cost more than they save.
 
 Collective: maybe_rebalance must be called on every rank at the same step (a Simulation
 callback on a step schedule).
@@ -57,6 +61,7 @@ MIN_FLUID_WIDTH = 4  # planes: the ghost layer and the free surface's band stay 
 MIN_GAIN = 0.97      # re-split only if the predicted imbalance drops below this times the current
 WINDOW = 32          # checks the cost model is fitted over (see the module's doc)
 HORIZON = 20         # checks over which a re-split must pay for itself (at most: the run's end)
+RESPLIT_BUDGET = 0.02  # re-splits (and their first steps) spend at most this share of the run's predicted wall time
 # the kernels of new block shapes, before a compile was measured: 1.7-6 s for the two
 # stream-collide kernels of each rank's new block on the 2-core VM (2 ranks), by its load
 COMPILE_SECONDS = 4.0
@@ -167,6 +172,7 @@ class Balancer:
         self._planes_cache = (None, None)  # ((step, axis), this block's plane counts)
         self._trend = {}  # axis -> [(step, plane counts)] of the last checks (look-ahead of the cuts)
         self._mark()
+        self._clock = (_time.perf_counter(), run.sim.step)  # the run's pace, for the budget
 
     def attach(self):
         """Check on the run's clock every `every` steps."""
@@ -276,6 +282,17 @@ class Balancer:
         if run.fluid is not None and not self._widths(new) <= self._seen:
             spent += self.compile_seconds
         return saved, spent
+
+    def within_budget(self, step, cost):
+        """Whether the re-splits so far, their first steps and one more costing `cost` seconds
+        stay within RESPLIT_BUDGET of the run's predicted wall time: the seconds since this
+        balancer started (the largest over the ranks) plus the steps left at the pace of
+        those. Collective."""
+        t0, s0 = self._clock
+        elapsed = self.run.comm.allreduce(_time.perf_counter() - t0, op=_max())
+        done = max(step - s0, 1)
+        total = elapsed + max(self.run.sim.stop_step - step, 0) * elapsed / done
+        return self.seconds + self.first_step_seconds + cost <= RESPLIT_BUDGET * total
 
     def _cold_shape(self):
         """This rank's block shape ("nx x ny x nz") if its generated kernels are not in numba's
@@ -392,7 +409,7 @@ class Balancer:
         # the saving from the measured imbalance (the model's prediction of the current cuts
         # is diluted by its fixed time) to the predicted one
         gain, cost = self.worth(step, new, S1.max() / steps1 if usable else 0.0, max(measured, pred_old), pred_new)
-        if not self.force and gain <= cost:
+        if not self.force and (gain <= cost or not self.within_budget(step, cost)):
             self.skipped += 1
             return None
         secs = run.resplit(new)

@@ -158,3 +158,25 @@ def test_cuts_look_ahead_along_the_trend_of_the_plane_counts():
     assert np.array_equal(b.ahead(2, 600, c1, 0), c1)
     b._trend = {}
     assert np.array_equal(b.ahead(2, 700, c2, 100), c2)  # nothing to extrapolate from
+
+
+def test_resplits_stay_within_their_budget():
+    """Balancer.within_budget: the re-splits so far, their first steps and the next one's
+    cost against RESPLIT_BUDGET of the run's predicted wall time (the time so far plus the
+    steps left at that pace)."""
+    import time as _time
+    from types import SimpleNamespace
+
+    from mpi4py import MPI
+
+    from parlbm.balancer import RESPLIT_BUDGET, Balancer
+
+    b = Balancer.__new__(Balancer)
+    b.run = SimpleNamespace(comm=MPI.COMM_SELF, sim=SimpleNamespace(stop_step=4000))
+    b._clock = (_time.perf_counter() - 10.0, 0)  # 10 s for the first 1000 steps: 40 s predicted
+    b.seconds, b.first_step_seconds = 0.5, 0.1
+    room = RESPLIT_BUDGET * 40.0 - 0.6
+    assert b.within_budget(1000, 0.98 * room)
+    assert not b.within_budget(1000, 1.05 * room)
+    b.run.sim.stop_step = 1000  # the run ends now: 10 s
+    assert not b.within_budget(1000, 0.0)
