@@ -151,8 +151,8 @@ class Links:
             self.g_cell_start = np.concatenate([found[7], [found[3].size]]).astype(np.int64)
         else:  # cell order, then direction: the planes below the kept ones, those, the planes above
             old, shift, ka, kb_ = kept
-            self._assemble(self._found(flat_flag, flat_bid, 1, ka), old, shift, ka, kb_,
-                           self._found(flat_flag, flat_bid, kb_, nz - 1))
+            low, high = self._found(flat_flag, flat_bid, 1, ka), self._found(flat_flag, flat_bid, kb_, nz - 1)
+            self._assemble(low, old, shift, ka, kb_, high)
         self.kind = table.kind[self.bid]
         # fill(): the no-slip links as runs of consecutive link cells per direction (a copy
         # each, kernels.boundary.fill_no_slip_runs), the other kinds per cell (fill_links).
@@ -160,18 +160,18 @@ class Links:
         # spans of liquid (row_lo, row_hi) and the obstacles' whole, whose momentum exchange
         # (obstacle_forces_global) also reads the last step's copy, whose slots the cells
         # wetted since then would otherwise not have (a neighbour's halo values there).
-        runs = [np.empty(self.x.size, np.int64) for _ in range(3)]
-        nr, self.ns_walls = kb.no_slip_runs(self.x, self.q, self.kind, self.bid, FIRST_OBSTACLE, *runs)
-        self.ns_q, self.ns_start, self.ns_len = (a[:nr].copy() for a in runs)  # [0, ns_walls): the walls'
-        self.ns_chunk = run_chunks(self.ns_len)
         # The free-slip links with a source cell as runs too (kernels.boundary.fill_slip_runs:
         # a copy per run from the source cells' or the cells' own slots, no per-link indices);
         # fill_links then visits only the cells with other links (cell_other), and, with a
         # free surface, the interface cells (whose free-slip links exchange mass).
-        sl = [np.empty(self.g_x.size, np.int64) for _ in range(5)]
-        self.cell_other = np.empty(self.g_cell_start.size - 1, np.uint8)
-        nr = kb.slip_runs(self.g_x, self.g_code, self.g_src, self.g_qs, self.g_cell_start, *sl, self.cell_other)
-        self.sl_q, self.sl_qs, self.sl_start, self.sl_len, self.sl_soff = (a[:nr].copy() for a in sl)
+        if kept is None:
+            ns, sl, self.cell_other = self._runs(self.x, self.q, self.kind, self.bid, self.g_x, self.g_code,
+                                                 self.g_src, self.g_qs, self.g_cell_start)
+        else:  # a run lies in one row: those of the kept planes are the last block's, shifted
+            ns, sl, self.cell_other = self._runs_reused(low, old, shift, ka, kb_, high)
+        (self.ns_q, self.ns_start, self.ns_len), self.ns_walls = ns  # [0, ns_walls): the walls'
+        self.ns_chunk = run_chunks(self.ns_len)
+        self.sl_q, self.sl_qs, self.sl_start, self.sl_len, self.sl_soff = sl
         self.sl_chunk = run_chunks(self.sl_len)
         # the link cells fill_links visits (a free surface sets them each step)
         self.cells = np.flatnonzero(self.cell_other).astype(np.int64)
@@ -209,6 +209,63 @@ class Links:
             return None
         ka, kb_ = max(1, 1 - shift), min(self.shape[2] - 1, old.shape[2] - 1 - shift)
         return (old, int(shift), ka, kb_) if ka < kb_ else None
+
+    def _runs(self, x, q, kind, bid, g_x, g_code, g_src, g_qs, g_cell_start):
+        """((no-slip runs [q, start, len], the walls' count), free-slip runs [q, qs, start,
+        len, soff], cell_other) of these links (kernels.boundary.no_slip_runs, slip_runs)."""
+        runs = [np.empty(x.size, np.int64) for _ in range(3)]
+        nr, walls = kb.no_slip_runs(x, q, kind, bid, FIRST_OBSTACLE, *runs)
+        sl = [np.empty(g_x.size, np.int64) for _ in range(5)]
+        other = np.empty(g_cell_start.size - 1, np.uint8)
+        ns_ = kb.slip_runs(g_x, g_code, g_src, g_qs, g_cell_start, *sl, other)
+        return ([a[:nr].copy() for a in runs], int(walls)), [a[:ns_].copy() for a in sl], other
+
+    def _runs_reused(self, low, old, shift, ka, kb_, high):
+        """_runs of this block from those of the links found below plane ka and from kb on,
+        and the runs of `old` in its planes ka + shift <= k < kb + shift, shifted: a run lies
+        in one row of cells, so the kept planes' runs are the last block's. Merged group by
+        group (no-slip: the walls' then the obstacles', each by direction; free slip: by
+        direction; every group in cell order), which gives the arrays of _runs of all the
+        links (the re-split's runs without a pass over the kept links)."""
+        d = shift * self.sz
+        x0, x1 = (ka + shift) * self.sz, (kb_ + shift) * self.sz  # the kept cells in the old block
+
+        def part_runs(part):
+            x, q, b, gx, gcode, gsrc, gqs, starts = part
+            return self._runs(x, q, self.table.kind[b], b, gx, gcode, gsrc, gqs,
+                              np.concatenate([starts, [gx.size]]).astype(np.int64))
+
+        (lo_ns, lo_w), lo_sl, lo_other = part_runs(low)
+        (hi_ns, hi_w), hi_sl, hi_other = part_runs(high)
+
+        def merge(segments, at):
+            # segments: (arrays, lo, hi, kept) with the runs lo <= r < hi sorted by direction
+            # (arrays[0]) then start (arrays[at]); the kept one's clipped to x0 <= start < x1
+            out = [[] for _ in segments[0][0]]
+            for qq in range(19):
+                for arrays, a, b, kept in segments:
+                    qv = arrays[0][a:b]
+                    g0, g1 = a + np.searchsorted(qv, qq, "left"), a + np.searchsorted(qv, qq, "right")
+                    if kept:
+                        st = arrays[at][g0:g1]
+                        g0, g1 = g0 + np.searchsorted(st, x0), g0 + np.searchsorted(st, x1)
+                    for i, v in enumerate(arrays):
+                        out[i].append(v[g0:g1] - d if kept and i == at else v[g0:g1])
+            return out
+
+        old_ns = [old.ns_q, old.ns_start, old.ns_len]
+        walls = merge([(lo_ns, 0, lo_w, False), (old_ns, 0, old.ns_walls, True), (hi_ns, 0, hi_w, False)], 1)
+        obst = merge([(lo_ns, lo_w, lo_ns[0].size, False), (old_ns, old.ns_walls, old.ns_q.size, True),
+                      (hi_ns, hi_w, hi_ns[0].size, False)], 1)
+        ns = [np.concatenate(w + o).astype(np.int64) for w, o in zip(walls, obst)]
+        old_sl = [old.sl_q, old.sl_qs, old.sl_start, old.sl_len, old.sl_soff]
+        sl = [np.concatenate(v).astype(np.int64) for v in
+              merge([(lo_sl, 0, lo_sl[0].size, False), (old_sl, 0, old.sl_q.size, True),
+                     (hi_sl, 0, hi_sl[0].size, False)], 2)]
+        glo, ghi = np.searchsorted(old.g_x, [x0, x1])
+        clo, chi = np.searchsorted(old.g_cell_start[:-1], [glo, ghi])
+        other = np.concatenate([lo_other, old.cell_other[clo:chi], hi_other])
+        return (ns, sum(len(v) for v in walls[0])), sl, other
 
     def _found(self, flat_flag, flat_bid, k0, k1):
         """The per-link arrays (x, q, bid, g_x, g_code, g_src, g_qs, and the starts of the
