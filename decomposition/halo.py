@@ -88,6 +88,15 @@ def wait_yielding(requests, spins: int = 50, nap: float = 2e-5, statuses=None):
             time.sleep(nap)
 
 
+def finish_counts(requests, buffers):
+    """Wait for `requests` (the receives first, one per buffer of `buffers`, then the sends)
+    and return how many elements each receive brought (its buffer's dtype). Costs what
+    wait_yielding does."""
+    statuses = [MPI.Status() for _ in requests]
+    wait_yielding(requests, statuses=statuses)
+    return [st.Get_count(MPI.BYTE) // buf.itemsize for buf, st in zip(buffers, statuses)]
+
+
 class HaloExchange:
     """Ghost exchange of one field ``arr`` (shape ``components + subdomain.ghosted_shape``).
 
@@ -361,10 +370,8 @@ class SelectedHalo:
         reqs, self._requests = self._requests, None
         if not reqs:
             return
-        statuses = [MPI.Status() for _ in reqs]
-        wait_yielding(reqs, statuses=statuses)
-        for (src, tag, qs, cells, buf), st in zip(self._recv, statuses):
-            got = st.Get_count(MPI.BYTE) // buf.itemsize
+        counts = finish_counts(reqs, [r[-1] for r in self._recv])
+        for (src, tag, qs, cells, buf), got in zip(self._recv, counts):
             n = _unpack_selected(self.field, self._base, self.stride, qs, cells, self.flag, self.table, buf)
             if n != got:
                 raise RuntimeError(f"SelectedHalo: {got} values came from rank {src} (tag {tag}), "

@@ -14,7 +14,7 @@ import numpy as np
 from mpi4py import MPI
 
 from decomposition.halo import (OFFSETS, HaloExchange, SelectedHalo, _INDEX, _flat_cells, _region,
-                                selected_components, wait_yielding)
+                                finish_counts, selected_components)
 from parlbm import boundaries
 from parlbm.flags import FLUID, GAS, INTERFACE, REVERTED, TO_FLUID, TO_GAS
 from parlbm.kernels import freesurface as kf
@@ -294,10 +294,7 @@ class SourceMoments:
         reqs, self._requests = self._requests, None
         if not reqs:
             return
-        statuses = [MPI.Status() for _ in reqs]
-        wait_yielding(reqs, statuses=statuses)
-        for (src, tag, ghosts, buf), st in zip(self._recv, statuses):
-            n = st.Get_count(MPI.BYTE) // buf.itemsize
+        for (src, tag, ghosts, buf), n in zip(self._recv, finish_counts(reqs, [r[-1] for r in self._recv])):
             if not kf.unpack_source_moments(buf, n, ghosts, self.stride, self.mom):
                 raise RuntimeError(f"SourceMoments: a cell index out of range came from rank {src} (tag {tag})")
 
@@ -350,11 +347,8 @@ class InterfaceFill:
         reqs, self._requests = self._requests, None
         if not reqs:
             return
-        statuses = [MPI.Status() for _ in reqs]
-        wait_yielding(reqs, statuses=statuses)
-        for (src, tag, ghosts, buf), st in zip(self._recv, statuses):
-            got = st.Get_count(MPI.BYTE) // buf.itemsize
+        for (src, tag, ghosts, buf), got in zip(self._recv, finish_counts(reqs, [r[-1] for r in self._recv])):
             n = kf.unpack_interface_fill(ghosts, self.flag, self.mass, self.phi, buf)
             if n != got:
-                raise RuntimeError(f"InterfaceFill: {got} values came from rank {src} (tag {tag}), its "
-                                   f"{n // 2} interface ghosts here expected {n}: the flags differ")
+                raise RuntimeError(f"InterfaceFill: {got} values came from rank {src} (tag {tag}), {n} "
+                                   f"expected for the {n // 2} interface ghosts here: the flags differ")
