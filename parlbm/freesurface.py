@@ -250,7 +250,7 @@ class SourceMoments:
         for d in OFFSETS:
             qs = selected_components(C, d)
             dest, source = grid.neighbour(d), grid.neighbour(tuple(-s for s in d))
-            if len(qs) == 0:
+            if len(qs) == 0 or (dest == MPI.PROC_NULL and source == MPI.PROC_NULL):
                 continue
             offs = (np.asarray(C)[qs] @ strides).astype(np.int64)  # the neighbours across side d
             md = tuple(-s for s in d)
@@ -316,6 +316,8 @@ class InterfaceFill:
         self._send, self._recv, self._local = [], [], []
         for d in OFFSETS:
             dest, source = grid.neighbour(d), grid.neighbour(tuple(-s for s in d))
+            if dest == MPI.PROC_NULL and source == MPI.PROC_NULL:
+                continue
             md = tuple(-s for s in d)
             cells = _flat_cells(gshape, _region(shape, d, False))
             if dest == me:

@@ -589,19 +589,29 @@ def memory_estimate(scene, params: LatticeParams, ranks: int = 1, dims="auto") -
         # halo buffers (faces with another rank beyond): 5 populations
         # cross a face, both copies, send + receive
         face = 0  # faces with another rank beyond (a periodic wrap onto the same rank copies in place)
+        inner = 0  # the same faces' interior cells (what the selected exchanges index)
         for a in range(3):
             if grid.dims[a] > 1:  # an end block of a non-periodic axis has one, a middle one two
                 sides = 2 if scene.domain.periodic[a] or grid.dims[a] > 2 else 1
                 face += sides * math.prod(ghosted[b] for b in range(3) if b != a)
+                inner += sides * math.prod(ghosted[b] - 2 for b in range(3) if b != a)
         parts["halo buffers"] = 2 * 2 * 5 * face * isz
         if scene.free_surface:
             # mass, phi, share, momentum (4), wall_dm, rho_in: float64; six int64 cell lists,
             # the run buffers (G/2 each), flag_tmp, band_mark, mark_new
             parts["free surface"] = (3 + 2) * 8 * G + 4 * 8 * GS + 6 * 8 * G + 2 * 8 * (G // 2) + 3 * G
-            # send + receive per face: flag, mass, fill, shares, the shell moments (4), both
+            # send + receive per face cell: flag, mass, fill (set-up and restart); the
+            # step's selected exchanges, buffer and cell index each: moments for new
+            # interface cells (index + 4), interface mass and fill (2), shares (1); both
             # population copies whole (the exchange after a restart), the tau of a rheology
             tau = 8 if fluid.rheology != "newtonian" or fluid.les is not None else 0
-            parts["free-surface halo buffers"] = 2 * face * (1 + 3 * 8 + 4 * 8 + 2 * Q * isz + tau)
+            selected = (5 + 2 + 1) * 8 + 3 * 8
+            # a periodic wrap onto the same rank: the selected exchanges keep the cell
+            # indices of its images (source and ghost, three exchanges)
+            local = sum(2 * math.prod(ghosted[b] - 2 for b in range(3) if b != a) for a in range(3)
+                        if scene.domain.periodic[a] and grid.dims[a] == 1)
+            parts["free-surface halo buffers"] = (2 * face * (1 + 2 * 8 + 2 * Q * isz + tau) + 2 * inner * selected
+                                                  + 3 * 2 * 8 * local)
         # set-up: fill fraction, liquid depth, initial density (float64), solid mask, gas masks
         setup = (3 * 8 + 3) * G if scene.free_surface else (2 * 8 + 1 + 8) * G
         # a snapshot: density and velocity moments, the SI copies of the fields written
