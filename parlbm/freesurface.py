@@ -13,8 +13,8 @@ import numpy as np
 
 from mpi4py import MPI
 
-from decomposition.halo import (OFFSETS, HaloExchange, SelectedHalo, _INDEX, _flat_cells, _region,
-                                finish_counts, selected_components)
+from decomposition.halo import (OFFSETS, HaloExchange, SelectedHalo, _INDEX, _copy_selected, _flat_cells,
+                                _region, finish_counts, selected_components)
 from parlbm import boundaries
 from parlbm.flags import FLUID, GAS, INTERFACE, REVERTED, TO_FLUID, TO_GAS
 from parlbm.kernels import freesurface as kf
@@ -228,7 +228,56 @@ class FreeSurface:
         return self.phi[1:-1, 1:-1, 1:-1].copy()
 
 
-class SourceMoments:
+class _FaceMessages:
+    """Messages of variable length to the neighbours at the 26 offsets, one per side's layer
+    of cells, `width` values per cell at most: the skeleton of SourceMoments and
+    InterfaceFill. `_send`: (dest, tag, side d, the side's outer layer cells, buffer);
+    `_recv`: (source, tag, the ghost cells of side -d in the sender's order, buffer);
+    `_local`: (d, cells, their ghost images) for a neighbour that is this block."""
+
+    CHECKPOINT_COVERAGE = {"_requests": "scratch of one exchange"}
+
+    def _sides(self, sub, width, tag0, sides):
+        grid, gshape, shape, me = sub.grid, sub.ghosted_shape, sub.shape, sub.grid.rank
+        self.comm = grid.comm
+        self._send, self._recv, self._local = [], [], []
+        for d in sides:
+            dest, source = grid.neighbour(d), grid.neighbour(tuple(-s for s in d))
+            if dest == MPI.PROC_NULL and source == MPI.PROC_NULL:
+                continue
+            md = tuple(-s for s in d)
+            cells = _flat_cells(gshape, _region(shape, d, False))
+            ghosts = _flat_cells(gshape, _region(shape, md, True))
+            if dest == me:
+                self._local.append((d, cells, ghosts))
+                continue
+            tag = tag0 + _INDEX[md]
+            if dest != MPI.PROC_NULL:
+                self._send.append((dest, tag, d, cells, np.empty(width * len(cells))))
+            if source != MPI.PROC_NULL:
+                self._recv.append((source, tag, ghosts, np.empty(width * len(cells))))
+        self._requests = None
+
+    def _post(self, counts):
+        """Post the receives and send the first counts[i] values of each send buffer."""
+        if self._requests is not None:
+            raise RuntimeError(f"{type(self).__name__}.start() called twice without finish()")
+        reqs = [self.comm.Irecv(buf, source=src, tag=tag) for src, tag, _, buf in self._recv]
+        reqs += [self.comm.Isend(buf[:n], dest=dst, tag=tag) for (dst, tag, _, _, buf), n in zip(self._send, counts)]
+        self._requests = reqs
+
+    def _received(self):
+        """Wait; [(source, tag, ghosts, buffer, values received)] of the receives."""
+        if self._requests is None:
+            raise RuntimeError(f"{type(self).__name__}.finish() called without start()")
+        reqs, self._requests = self._requests, None
+        if not reqs:
+            return []
+        counts = finish_counts(reqs, [r[-1] for r in self._recv])
+        return [(*r, n) for r, n in zip(self._recv, counts)]
+
+
+class SourceMoments(_FaceMessages):
     """Ghost exchange of the moments (rho, j) that init_new_interface reads from ghost cells:
     a new interface cell beside a rank's face takes the mean of its liquid neighbours,
     ghosts included. Only the cells of each side's outer interior layer that are sources
@@ -242,30 +291,13 @@ class SourceMoments:
     CHECKPOINT_COVERAGE = {"_requests": "scratch of one exchange", "_counts": "scratch of one exchange"}
 
     def __init__(self, sub, mom, stride, flag):
-        grid, gshape = sub.grid, sub.ghosted_shape
-        self.comm, self.mom, self.stride, self.flag = grid.comm, mom, int(stride), flag
-        strides = np.array(cell_strides(gshape), dtype=np.int64)
-        shape, me = sub.shape, grid.rank
-        self._send, self._recv, self._local = [], [], []
-        for d in OFFSETS:
-            qs = selected_components(C, d)
-            dest, source = grid.neighbour(d), grid.neighbour(tuple(-s for s in d))
-            if len(qs) == 0 or (dest == MPI.PROC_NULL and source == MPI.PROC_NULL):
-                continue
-            offs = (np.asarray(C)[qs] @ strides).astype(np.int64)  # the neighbours across side d
-            md = tuple(-s for s in d)
-            cells = _flat_cells(gshape, _region(shape, d, False))
-            if dest == me:
-                self._local.append((cells, offs, _flat_cells(gshape, _region(shape, md, True))))
-                continue
-            tag = 600 + _INDEX[md]
-            if dest != MPI.PROC_NULL:
-                self._send.append((dest, tag, cells, offs, np.empty(5 * len(cells))))
-            if source != MPI.PROC_NULL:
-                self._recv.append((source, tag, _flat_cells(gshape, _region(shape, md, True)),
-                                   np.empty(5 * len(cells))))
+        self.mom, self.stride, self.flag = mom, int(stride), flag
+        strides = np.array(cell_strides(sub.ghosted_shape), dtype=np.int64)
+        # the sides some populations cross, and the offsets of the neighbours across each
+        self._offs = {d: (np.asarray(C)[qs] @ strides).astype(np.int64)
+                      for d in OFFSETS for qs in [selected_components(C, d)] if len(qs)}
+        self._sides(sub, 5, 600, list(self._offs))
         self._counts = [0] * len(self._send)
-        self._requests = None
 
     @property
     def active(self):
@@ -275,31 +307,21 @@ class SourceMoments:
         """The moments to send (copy `base` of F), and those of the periodic images within
         the block. Local."""
         G = self.stride
-        for i, (_, _, cells, offs, buf) in enumerate(self._send):
-            self._counts[i] = kf.pack_source_moments(F, base, G, cells, offs, self.flag, buf)
-        for cells, offs, images in self._local:
-            kf.copy_source_moments(F, base, G, cells, offs, self.flag, images, self.mom)
+        for i, (_, _, d, cells, buf) in enumerate(self._send):
+            self._counts[i] = kf.pack_source_moments(F, base, G, cells, self._offs[d], self.flag, buf)
+        for d, cells, images in self._local:
+            kf.copy_source_moments(F, base, G, cells, self._offs[d], self.flag, images, self.mom)
 
     def start(self):
-        if self._requests is not None:
-            raise RuntimeError("SourceMoments.start() called twice without finish()")
-        reqs = [self.comm.Irecv(buf, source=src, tag=tag) for src, tag, _, buf in self._recv]
-        reqs += [self.comm.Isend(buf[:n], dest=dst, tag=tag)
-                 for (dst, tag, _, _, buf), n in zip(self._send, self._counts)]
-        self._requests = reqs
+        self._post(self._counts)
 
     def finish(self):
-        if self._requests is None:
-            raise RuntimeError("SourceMoments.finish() called without start()")
-        reqs, self._requests = self._requests, None
-        if not reqs:
-            return
-        for (src, tag, ghosts, buf), n in zip(self._recv, finish_counts(reqs, [r[-1] for r in self._recv])):
+        for src, tag, ghosts, buf, n in self._received():
             if not kf.unpack_source_moments(buf, n, ghosts, self.stride, self.mom):
                 raise RuntimeError(f"SourceMoments: a cell index out of range came from rank {src} (tag {tag})")
 
 
-class InterfaceFill:
+class InterfaceFill(_FaceMessages):
     """Ghost exchange of the mass and fill after the conversions: of each side's layer only
     the interface cells' (kernels.freesurface.pack_interface_fill); the receiver sets the
     other ghosts' fill from their flags (fluid 1, others 0), which must have come in first
@@ -307,49 +329,26 @@ class InterfaceFill:
     the receiver's interface ghosts. Periodic images within the block are copied whole in
     start(). Collective."""
 
-    CHECKPOINT_COVERAGE = {"_requests": "scratch of one exchange"}
+    CHECKPOINT_COVERAGE = {"_requests": "scratch of one exchange", "_counts": "scratch of one exchange",
+                           "_all": "a constant (every flag passes)", "_comp": "a constant (one component)"}
 
     def __init__(self, sub, flag, mass, phi):
-        grid, gshape = sub.grid, sub.ghosted_shape
-        self.comm, self.flag, self.mass, self.phi = grid.comm, flag, mass, phi
-        shape, me = sub.shape, grid.rank
-        self._send, self._recv, self._local = [], [], []
-        for d in OFFSETS:
-            dest, source = grid.neighbour(d), grid.neighbour(tuple(-s for s in d))
-            if dest == MPI.PROC_NULL and source == MPI.PROC_NULL:
-                continue
-            md = tuple(-s for s in d)
-            cells = _flat_cells(gshape, _region(shape, d, False))
-            if dest == me:
-                self._local.append((cells, _flat_cells(gshape, _region(shape, md, True))))
-                continue
-            tag = 1300 + _INDEX[md]
-            if dest != MPI.PROC_NULL:
-                self._send.append((dest, tag, cells, np.empty(2 * len(cells))))
-            if source != MPI.PROC_NULL:
-                self._recv.append((source, tag, _flat_cells(gshape, _region(shape, md, True)),
-                                   np.empty(2 * len(cells))))
-        self._requests = None
+        self.flag, self.mass, self.phi = flag, mass, phi
+        self._sides(sub, 2, 1300, OFFSETS)
+        self._counts = [0] * len(self._send)
+        self._all = np.ones(256, np.uint8)  # the periodic images: every cell
+        self._comp = np.zeros(1, np.int64)
 
     def start(self):
-        if self._requests is not None:
-            raise RuntimeError("InterfaceFill.start() called twice without finish()")
-        reqs = [self.comm.Irecv(buf, source=src, tag=tag) for src, tag, _, buf in self._recv]
-        for dst, tag, cells, buf in self._send:
-            n = kf.pack_interface_fill(cells, self.flag, self.mass, self.phi, buf)
-            reqs.append(self.comm.Isend(buf[:n], dest=dst, tag=tag))
-        for src, dst in self._local:
-            self.mass[dst] = self.mass[src]
-            self.phi[dst] = self.phi[src]
-        self._requests = reqs
+        for i, (_, _, _, cells, buf) in enumerate(self._send):
+            self._counts[i] = kf.pack_interface_fill(cells, self.flag, self.mass, self.phi, buf)
+        self._post(self._counts)
+        for _, cells, images in self._local:
+            for a in (self.mass, self.phi):
+                _copy_selected(a, 0, 1, self._comp, cells, images, self.flag, self._all)
 
     def finish(self):
-        if self._requests is None:
-            raise RuntimeError("InterfaceFill.finish() called without start()")
-        reqs, self._requests = self._requests, None
-        if not reqs:
-            return
-        for (src, tag, ghosts, buf), got in zip(self._recv, finish_counts(reqs, [r[-1] for r in self._recv])):
+        for src, tag, ghosts, buf, got in self._received():
             n = kf.unpack_interface_fill(ghosts, self.flag, self.mass, self.phi, buf)
             if n != got:
                 raise RuntimeError(f"InterfaceFill: {got} values came from rank {src} (tag {tag}), {n} "
